@@ -191,6 +191,7 @@ class ControllerNode(IbevNode):
     def _arm(self) -> None:
         # the command publisher appears only now: the plant and the estimator wait for it
         self.pub_cmd = self.pub(Vector3Stamped, contract.COMMAND)
+        self._cmd_msg = None  # the command message, refilled every step
         self.when_ready([(f"{self.params.expected_subscribers} subscriber(s) of "
                           f"{contract.COMMAND}",
                           matched_subs(self.pub_cmd, self.params.expected_subscribers))],
@@ -295,9 +296,11 @@ class ControllerNode(IbevNode):
         x_hat = self.states.pop(stamp)
         r = self.s2o * self.refs.pop(stamp)
         u = self.core.step(x_hat, r)
-        self.pub_cmd.publish(convert.command_to_msg(
+        self._cmd_msg = convert.command_to_msg(
             stamp, u, float(getattr(self.core, "u_unsat", u)),
-            float(getattr(self.core, "integrator", math.nan))))
+            float(getattr(self.core, "integrator", math.nan)),
+            out=self._cmd_msg)  # refilled: publish serialises at once
+        self.pub_cmd.publish(self._cmd_msg)
         self.steps += 1
         self.last_stamp = stamp
         # drop anything older (realtime: a sample whose partner never came)

@@ -152,6 +152,7 @@ class EstimatorNode(IbevNode):
         self.make_input_guard(p.dt_ns, 0 if p.time_mode == "sim" else None,
                               exact=p.time_mode == "sim")
         self.pub_est = self.pub(JointState, contract.ESTIMATE)
+        self._est_msg = None  # the estimate message, refilled every step
         self.sub_cmd = self.sub(Vector3Stamped, contract.COMMAND, self._on_command)
         self.sub(Header, contract.PROFILE_END, self._on_end)
         self.sub_state = None
@@ -261,9 +262,11 @@ class EstimatorNode(IbevNode):
     def _correct_publish(self, stamp: int, y: float) -> None:
         self.core.update(y)
         var = getattr(self.core, "variances", None)
-        self.pub_est.publish(convert.labelled_to_msg(
+        self._est_msg = convert.labelled_to_msg(
             stamp, self.labels, self.core.x,
-            np.zeros(len(self.labels)) if var is None else var))
+            np.zeros(len(self.labels)) if var is None else var,
+            out=self._est_msg)  # refilled: publish serialises at once
+        self.pub_est.publish(self._est_msg)
         self.last_stamp = stamp
         self._check_end()
 

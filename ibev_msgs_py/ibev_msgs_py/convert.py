@@ -15,6 +15,7 @@ place that flips the sign is :func:`battery_to_msg` / :func:`battery_from_msg`.
 
 from __future__ import annotations
 
+import array
 import math
 from dataclasses import dataclass
 from typing import Mapping, Optional, Sequence, Tuple
@@ -57,6 +58,36 @@ def header(stamp_ns: int, frame_id: str = "") -> Header:
     return Header(stamp=ns_to_time(stamp_ns), frame_id=frame_id)
 
 
+def set_time(stamp: Time, stamp_ns: int) -> None:
+    """Write ``stamp_ns`` into an existing ``Time`` (the checks of :func:`ns_to_time`)."""
+    stamp_ns = int(stamp_ns)
+    if stamp_ns < 0:
+        raise ValueError(f"stamp_ns must be >= 0, got {stamp_ns}")
+    sec, nsec = divmod(stamp_ns, NS_PER_S)
+    if sec > 2**31 - 1:
+        raise ValueError(f"stamp_ns={stamp_ns} overflows builtin_interfaces/Time.sec (int32)")
+    stamp.sec, stamp.nanosec = sec, nsec
+
+
+def _float64s(values) -> array.array:
+    """float64 values as the ``array('d')`` a rosidl sequence<double> field takes as is.
+
+    A list would be checked element by element by the generated setter (~10x slower)."""
+    out = array.array("d")
+    out.frombytes(np.ascontiguousarray(values, dtype=np.float64).tobytes())
+    return out
+
+
+def _reuse(out, msg_type, stamp_ns: int):
+    """``out`` (a message to refill) or a new ``msg_type``, with the stamp set.
+
+    Refilling one message per publisher is safe: ``publish`` serialises before it
+    returns, and a new message costs ~10x a refill in rclpy's generated classes."""
+    msg = msg_type() if out is None else out
+    set_time(msg.header.stamp, stamp_ns)
+    return msg
+
+
 def stamp_of(msg) -> int:
     """Integer-nanosecond ``header.stamp`` of any stamped message (or of a ``Header``)."""
     hdr = msg if isinstance(msg, Header) else msg.header
@@ -74,9 +105,11 @@ def step_of(stamp_ns: int, dt_ns: int, t0_ns: int = 0) -> int:
 
 
 # --------------------------------------------------------------------------- clock
-def clock_to_msg(stamp_ns: int) -> Clock:
-    """``rosgraph_msgs/Clock`` for simulated time ``stamp_ns``."""
-    return Clock(clock=ns_to_time(stamp_ns))
+def clock_to_msg(stamp_ns: int, out: Optional[Clock] = None) -> Clock:
+    """``rosgraph_msgs/Clock`` for simulated time ``stamp_ns`` (refills ``out`` if given)."""
+    msg = Clock() if out is None else out
+    set_time(msg.clock, stamp_ns)
+    return msg
 
 
 def clock_from_msg(msg: Clock) -> int:
@@ -122,8 +155,9 @@ def labelled_to_msg(
     names: Sequence[str],
     values,
     variances=None,
+    out: Optional[JointState] = None,
 ) -> JointState:
-    """Build a labelled vector message.
+    """Build a labelled vector message (or refill ``out``, a message from an earlier call).
 
     Parameters
     ----------
@@ -135,21 +169,30 @@ def labelled_to_msg(
         Values (float64, copied exactly).
     variances : array_like, shape (n,), optional
         Put in ``velocity`` (e.g. diag(P) of a Kalman filter).
+    out : JointState, optional
+        Message to refill (its names are replaced only when they differ).
     """
-    names = [str(n) for n in names]
     vals = np.asarray(values, dtype=np.float64).reshape(-1)
     if vals.shape[0] != len(names):
         raise ValueError(f"values has {vals.shape[0]} entries but names has {len(names)}")
-    msg = JointState(header=header(stamp_ns), name=names)
-    msg.position = vals.tolist()
+    var = None
     if variances is not None:
         var = np.asarray(variances, dtype=np.float64).reshape(-1)
         if var.shape[0] != len(names):
             raise ValueError(
                 f"variances has {var.shape[0]} entries but names has {len(names)}"
             )
-        msg.velocity = var.tolist()
+    msg = _reuse(out, JointState, stamp_ns)
+    _set_names(msg, names)
+    msg.position = _float64s(vals)
+    msg.velocity = _float64s(var) if var is not None else array.array("d")
     return msg
+
+
+def _set_names(msg: JointState, names: Sequence[str]) -> None:
+    names = [str(n) for n in names]
+    if msg.name != names:  # a refilled message keeps its names (the setter checks each)
+        msg.name = names
 
 
 def labelled_from_msg(msg: JointState) -> Labelled:
@@ -168,10 +211,11 @@ def labelled_from_msg(msg: JointState) -> Labelled:
     return Labelled(time_to_ns(msg.header.stamp), names, values, variances)
 
 
-def energy_to_msg(stamp_ns: int, energy: Mapping[str, float]) -> JointState:
+def energy_to_msg(stamp_ns: int, energy: Mapping[str, float],
+                  out: Optional[JointState] = None) -> JointState:
     """``plant/energy``: the plant's cumulative bookkeeping as a labelled vector (sorted labels)."""
     names = sorted(energy)
-    return labelled_to_msg(stamp_ns, names, [float(energy[n]) for n in names])
+    return labelled_to_msg(stamp_ns, names, [float(energy[n]) for n in names], out=out)
 
 
 def energy_from_msg(msg: JointState) -> Tuple[int, dict]:
@@ -210,16 +254,20 @@ def joint_states_to_msg(
     position_rad,
     velocity_radps,
     effort_nm,
+    out: Optional[JointState] = None,
 ) -> JointState:
-    """``plant/joint_states``; NaN where a value is not measured (e.g. an unmodelled angle)."""
+    """``plant/joint_states``; NaN where a value is not measured (e.g. an unmodelled angle).
+
+    ``out``: a message from an earlier call to refill."""
     n = len(names)
     arrays = [np.asarray(a, dtype=np.float64).reshape(-1) for a in
               (position_rad, velocity_radps, effort_nm)]
     for label, arr in zip(("position_rad", "velocity_radps", "effort_nm"), arrays):
         if arr.shape[0] != n:
             raise ValueError(f"{label} has {arr.shape[0]} entries, expected {n} (one per joint)")
-    msg = JointState(header=header(stamp_ns), name=[str(s) for s in names])
-    msg.position, msg.velocity, msg.effort = (a.tolist() for a in arrays)
+    msg = _reuse(out, JointState, stamp_ns)
+    _set_names(msg, names)
+    msg.position, msg.velocity, msg.effort = (_float64s(a) for a in arrays)
     return msg
 
 
@@ -261,12 +309,14 @@ def battery_to_msg(
     soc_frac: float,
     capacity_ah: float = math.nan,
     temp_c: float = math.nan,
+    out: Optional[BatteryState] = None,
 ) -> BatteryState:
     """``plant/battery`` from ibev-sign values; flips the current to the ROS sign.
 
-    ``charge = soc * capacity`` (Ah); ``temperature`` NaN unless the model has one.
+    ``charge = soc * capacity`` (Ah); ``temperature`` NaN unless the model has one;
+    ``out``: a message from an earlier call to refill.
     """
-    msg = BatteryState(header=header(stamp_ns))
+    msg = _reuse(out, BatteryState, stamp_ns)
     msg.voltage = float(v_b_v)
     msg.current = -float(i_b_a)  # ROS sign: negative while discharging
     msg.percentage = float(soc_frac)
@@ -292,10 +342,13 @@ def battery_from_msg(msg: BatteryState) -> BatterySample:
 
 # --------------------------------------------------------------------------- vector3 scalars
 def vector3_to_msg(stamp_ns: int, x: float, y: float = 0.0, z: float = 0.0,
-                   frame_id: str = "") -> Vector3Stamped:
-    """A stamped float64 triple (``geometry_msgs/Vector3Stamped``)."""
-    msg = Vector3Stamped(header=header(stamp_ns, frame_id))
-    msg.vector.x, msg.vector.y, msg.vector.z = float(x), float(y), float(z)
+                   frame_id: str = "", out: Optional[Vector3Stamped] = None) -> Vector3Stamped:
+    """A stamped float64 triple (``geometry_msgs/Vector3Stamped``); refills ``out`` if given."""
+    msg = _reuse(out, Vector3Stamped, stamp_ns)
+    if msg.header.frame_id != frame_id:
+        msg.header.frame_id = frame_id
+    v = msg.vector
+    v.x, v.y, v.z = float(x), float(y), float(z)
     return msg
 
 
@@ -315,9 +368,10 @@ class Command:
     x_i: float
 
 
-def command_to_msg(stamp_ns: int, u_c: float, u_unsat: float, x_i: float) -> Vector3Stamped:
+def command_to_msg(stamp_ns: int, u_c: float, u_unsat: float, x_i: float,
+                   out: Optional[Vector3Stamped] = None) -> Vector3Stamped:
     """``control/command``: x = duty u_c, y = unsaturated command, z = integrator state."""
-    return vector3_to_msg(stamp_ns, u_c, u_unsat, x_i)
+    return vector3_to_msg(stamp_ns, u_c, u_unsat, x_i, out=out)
 
 
 def command_from_msg(msg: Vector3Stamped) -> Command:
@@ -325,9 +379,10 @@ def command_from_msg(msg: Vector3Stamped) -> Command:
     return Command(*vector3_from_msg(msg))
 
 
-def motor_to_msg(stamp_ns: int, i_m_a: float, v_m_v: float, v_b_v: float) -> Vector3Stamped:
+def motor_to_msg(stamp_ns: int, i_m_a: float, v_m_v: float, v_b_v: float,
+                 out: Optional[Vector3Stamped] = None) -> Vector3Stamped:
     """``plant/motor``: x = motor current, y = motor voltage, z = battery voltage (float64)."""
-    return vector3_to_msg(stamp_ns, i_m_a, v_m_v, v_b_v)
+    return vector3_to_msg(stamp_ns, i_m_a, v_m_v, v_b_v, out=out)
 
 
 def motor_from_msg(msg: Vector3Stamped) -> Tuple[int, float, float, float]:
@@ -335,9 +390,10 @@ def motor_from_msg(msg: Vector3Stamped) -> Tuple[int, float, float, float]:
     return vector3_from_msg(msg)
 
 
-def grade_to_msg(stamp_ns: int, grade_frac: float) -> Vector3Stamped:
+def grade_to_msg(stamp_ns: int, grade_frac: float,
+                 out: Optional[Vector3Stamped] = None) -> Vector3Stamped:
     """``reference/grade``: x = road grade (rise/run)."""
-    return vector3_to_msg(stamp_ns, grade_frac)
+    return vector3_to_msg(stamp_ns, grade_frac, out=out)
 
 
 def grade_from_msg(msg: Vector3Stamped) -> Tuple[int, float]:
@@ -347,9 +403,12 @@ def grade_from_msg(msg: Vector3Stamped) -> Tuple[int, float]:
 
 
 # --------------------------------------------------------------------------- speeds
-def speed_to_msg(stamp_ns: int, speed_mps: float, frame_id: str = "") -> TwistStamped:
+def speed_to_msg(stamp_ns: int, speed_mps: float, frame_id: str = "",
+                 out: Optional[TwistStamped] = None) -> TwistStamped:
     """``reference/speed`` / ``plant/vehicle_speed``: twist.linear.x = speed (m/s)."""
-    msg = TwistStamped(header=header(stamp_ns, frame_id))
+    msg = _reuse(out, TwistStamped, stamp_ns)
+    if msg.header.frame_id != frame_id:
+        msg.header.frame_id = frame_id
     msg.twist.linear.x = float(speed_mps)
     return msg
 

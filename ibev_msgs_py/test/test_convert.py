@@ -135,3 +135,50 @@ def test_convert_does_not_import_rclpy():
     code = ("import sys, ibev_msgs_py.convert; "
             "sys.exit(1 if 'rclpy' in sys.modules else 0)")
     assert subprocess.run([sys.executable, "-c", code]).returncode == 0
+
+
+def _builders(rng):
+    """(name, build(out)) pairs of every *_to_msg with a refillable message, random values."""
+    v = rng.normal(size=12)
+    names5 = [f"x{i}_unit" for i in range(5)]
+    energy = {f"E{i}_J": float(x) for i, x in enumerate(v)}
+    t = int(rng.integers(0, 10**12))
+    return [
+        ("clock", lambda out: convert.clock_to_msg(t, out=out)),
+        ("labelled", lambda out: convert.labelled_to_msg(t, names5, v[:5], v[5:10], out=out)),
+        ("labelled3", lambda out: convert.labelled_to_msg(t, names5[:3], v[:3], out=out)),
+        ("energy", lambda out: convert.energy_to_msg(t, energy, out=out)),
+        ("joint_states", lambda out: convert.joint_states_to_msg(
+            t, ["motor", "wheel", "final_drive"][:2 + int(v[0] > 0)], v[:3][:2 + int(v[0] > 0)],
+            v[3:6][:2 + int(v[0] > 0)], v[6:9][:2 + int(v[0] > 0)], out=out)),
+        ("battery", lambda out: convert.battery_to_msg(t, 300 + v[0], v[1], 0.5, 60.0, v[2], out=out)),
+        ("motor", lambda out: convert.motor_to_msg(t, v[0], v[1], v[2], out=out)),
+        ("command", lambda out: convert.command_to_msg(t, v[0], v[1], v[2], out=out)),
+        ("grade", lambda out: convert.grade_to_msg(t, v[0], out=out)),
+        ("speed", lambda out: convert.speed_to_msg(t, v[0], out=out)),
+    ]
+
+
+def test_refilled_messages_equal_fresh_ones():
+    """``out=``: a message refilled over many calls (changing stamps, values, label sets and
+    joint counts) is equal, field for field, to one built fresh from the same values."""
+    rng = np.random.default_rng(11)
+    outs = {}
+    for _ in range(40):
+        for name, build in _builders(rng):
+            fresh = build(None)
+            refilled = build(outs.get(name))
+            if name in outs:
+                assert refilled is outs[name]  # the same object, refilled
+            outs[name] = refilled
+            assert refilled == fresh, name
+
+
+def test_refill_keeps_the_stamp_checks():
+    msg = convert.speed_to_msg(5, 1.0)
+    with pytest.raises(ValueError, match="stamp_ns must be >= 0"):
+        convert.speed_to_msg(-1, 1.0, out=msg)
+    with pytest.raises(ValueError, match="overflows"):
+        convert.clock_to_msg(2**31 * convert.NS_PER_S, out=convert.clock_to_msg(0))
+    with pytest.raises(ValueError, match="values has 2 entries but names has 3"):
+        convert.labelled_to_msg(0, ["a", "b", "c"], [1.0, 2.0], out=convert.labelled_to_msg(0, ["a"], [1]))

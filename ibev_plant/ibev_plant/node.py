@@ -218,8 +218,11 @@ def output_kind_of(core: Any) -> str:
 
 
 def sample_msgs(stamp_ns: int, m: Any, output_kind: str, capacity_ah: float,
-                state_labels: Sequence[str], state: np.ndarray) -> List[Tuple[str, Any]]:
+                state_labels: Sequence[str], state: np.ndarray,
+                outs: Optional[Dict[str, Any]] = None) -> List[Tuple[str, Any]]:
     """The step's contract messages from one ``Measurement`` (topic, message) in publish order.
+
+    ``outs`` (topic -> message of an earlier call) are refilled instead of built anew.
 
     The measured output y (noisy when noise is on) is the motor joint's velocity for speed
     models and its effort for torque models; the other joint fields are the true values.
@@ -237,14 +240,20 @@ def sample_msgs(stamp_ns: int, m: Any, output_kind: str, capacity_ah: float,
         pos.append(getattr(m, "theta_d_rad", nan))
         vel.append(omega_d)
         eff.append(nan)
-    js = convert.joint_states_to_msg(stamp_ns, names, pos, vel, eff)
+    o = {} if outs is None else outs
+    js = convert.joint_states_to_msg(stamp_ns, names, pos, vel, eff,
+                                     out=o.get(contract.JOINT_STATES))
     return [
         (contract.JOINT_STATES, js),
         (contract.BATTERY, convert.battery_to_msg(stamp_ns, m.v_b_v, m.i_b_a, m.soc_frac,
-                                                  capacity_ah, getattr(m, "temp_c", nan))),
-        (contract.MOTOR, convert.motor_to_msg(stamp_ns, m.i_m_a, m.v_m_v, m.v_b_v)),
-        (contract.VEHICLE_SPEED, convert.speed_to_msg(stamp_ns, m.speed_mps)),
-        (contract.PLANT_STATE, convert.labelled_to_msg(stamp_ns, state_labels, state)),
+                                                  capacity_ah, getattr(m, "temp_c", nan),
+                                                  out=o.get(contract.BATTERY))),
+        (contract.MOTOR, convert.motor_to_msg(stamp_ns, m.i_m_a, m.v_m_v, m.v_b_v,
+                                              out=o.get(contract.MOTOR))),
+        (contract.VEHICLE_SPEED, convert.speed_to_msg(stamp_ns, m.speed_mps,
+                                                      out=o.get(contract.VEHICLE_SPEED))),
+        (contract.PLANT_STATE, convert.labelled_to_msg(stamp_ns, state_labels, state,
+                                                       out=o.get(contract.PLANT_STATE))),
     ]
 
 
@@ -308,6 +317,12 @@ class PlantNode(IbevNode):
             (contract.JOINT_STATES, JointState), (contract.BATTERY, BatteryState),
             (contract.MOTOR, Vector3Stamped), (contract.VEHICLE_SPEED, TwistStamped),
             (contract.PLANT_STATE, JointState), (contract.PLANT_ENERGY, JointState))}
+        # one message per topic, refilled every step (publish serialises before returning)
+        self._outs: Dict[str, Any] = {name: t() for name, t in (
+            (contract.JOINT_STATES, JointState), (contract.BATTERY, BatteryState),
+            (contract.MOTOR, Vector3Stamped), (contract.VEHICLE_SPEED, TwistStamped),
+            (contract.PLANT_STATE, JointState), (contract.PLANT_ENERGY, JointState),
+            (contract.CLOCK, Clock))}
         self.sub_cmd = self.sub(Vector3Stamped, contract.COMMAND, self._on_command)
         self.sub_end = self.sub(Header, contract.PROFILE_END, self._on_end)
         self.sub_grade = (self.sub(Vector3Stamped, contract.GRADE_REFERENCE, self._on_grade)
@@ -435,11 +450,11 @@ class PlantNode(IbevNode):
         self.k = k
         stamp = self._stamp(k)
         if self.pub_clock is not None:
-            self.pub_clock.publish(convert.clock_to_msg(stamp))
+            self.pub_clock.publish(convert.clock_to_msg(stamp, out=self._outs[contract.CLOCK]))
         m = self.core.measure()
         state = np.asarray(self.core.state_as(list(self.state_labels)), dtype=np.float64)
         for name, msg in sample_msgs(stamp, m, self.output_kind, self.capacity_ah,
-                                     self.state_labels, state):
+                                     self.state_labels, state, outs=self._outs):
             self.pubs[name].publish(msg)
 
     def _integrate(self, u: float, grade: float, hold: bool = True) -> None:
@@ -448,7 +463,8 @@ class PlantNode(IbevNode):
         if hold:  # the safe command is not a command to hold after recovery
             self.u_valid = u
         self.pubs[contract.PLANT_ENERGY].publish(
-            convert.energy_to_msg(self._stamp(self.k + 1), self.core.energy))
+            convert.energy_to_msg(self._stamp(self.k + 1), self.core.energy,
+                                  out=self._outs[contract.PLANT_ENERGY]))
 
     def _try_advance(self) -> None:
         if self.pending_u is None or self.k < 0:

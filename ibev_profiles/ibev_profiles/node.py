@@ -123,6 +123,7 @@ class ProfileNode(IbevNode):
         self.make_input_guard(self.dt_ns, 0 if p.time_mode == "sim" else None,
                               exact=p.time_mode == "sim")
         self.pub_speed = self.pub(TwistStamped, contract.SPEED_REFERENCE)
+        self._speed_msg = self._grade_msg = None  # refilled every step
         self.pub_grade = self.pub(Vector3Stamped, contract.GRADE_REFERENCE) if p.publish_grade \
             else None
         self.pub_end = self.pub(Header, contract.PROFILE_END)
@@ -149,9 +150,14 @@ class ProfileNode(IbevNode):
             self.sub(JointState, contract.JOINT_STATES, self._on_sample)
 
     def _publish(self, k: int, stamp_ns: int) -> None:
+        # one message per topic, refilled (publish serialises before it returns)
         if self.pub_grade is not None:
-            self.pub_grade.publish(convert.grade_to_msg(stamp_ns, self.ref.grade_frac(k)))
-        self.pub_speed.publish(convert.speed_to_msg(stamp_ns, self.ref.speed_mps(k)))
+            self._grade_msg = convert.grade_to_msg(stamp_ns, self.ref.grade_frac(k),
+                                                   out=self._grade_msg)
+            self.pub_grade.publish(self._grade_msg)
+        self._speed_msg = convert.speed_to_msg(stamp_ns, self.ref.speed_mps(k),
+                                               out=self._speed_msg)
+        self.pub_speed.publish(self._speed_msg)
         self.last_k = k
 
     def _rejected(self, topic: str, rej: Rejected) -> None:
