@@ -7,6 +7,11 @@ Writing (:class:`BagRecorder`)
   ordinary mcap file that any mcap reader opens, not a compressed file).
 * Serialized bytes are written exactly as received (``raw=True`` subscriptions): no
   re-serialisation.
+* Per message, :meth:`BagRecorder.write` appends the mcap Message record to the rosbags
+  mcap writer's pending chunk itself (one ``struct.pack`` and two writes, about 4x cheaper
+  than ``Writer.write``), keeping every counter the writer's ``close`` reads; the file is
+  byte for byte what ``Writer.write`` writes (``test_cdr_fast.py`` compares them). A
+  rosbags whose writer does not look like 0.11's falls back to ``Writer.write``.
 * Streaming: rosbags holds one pending chunk in memory (closed at 1 MiB); :meth:`flush`
   closes the pending chunk and flushes the file, and the monitor calls it once a second,
   so memory does not grow with the run and a killed recorder loses at most the last
@@ -41,6 +46,7 @@ truncated).
 from __future__ import annotations
 
 import json
+import struct
 import time
 from pathlib import Path
 from typing import Any, Dict, Iterator, Mapping, Optional, Sequence, Tuple
@@ -54,6 +60,12 @@ RUN_META_TYPE = "std_msgs/msg/String"
 CUSTOM_DATA_KEY = "ibev.run_meta"
 #: custom_data key written by :func:`recover` (JSON object).
 RECOVERED_KEY = "ibev.recovered"
+
+#: mcap Message record head: opcode 0x05, record length, channel id, sequence 0, log
+#: time, publish time (rosbags ``McapWriter.write``).
+_MSG_HEAD = struct.Struct("<BQHIQQ").pack
+#: Pending chunk size above which rosbags' mcap writer closes the chunk.
+_CHUNK_BYTES = 2 ** 20
 
 _TYPESTORE = None
 _MSGDEFS: Dict[str, Any] = {}
@@ -138,10 +150,14 @@ class BagRecorder:
         message on ``run_meta_topic``.
     run_meta_topic : str
         Resolved name of the metadata topic.
+    direct : bool
+        Append messages to the mcap chunk directly when the rosbags writer allows it
+        (default; see module docstring); False: every message through ``Writer.write``
+        (the reference, for tests and benchmarks).
     """
 
     def __init__(self, path, topics: Sequence[Tuple[str, str]], run_meta: Mapping[str, Any],
-                 run_meta_topic: str = "/" + RUN_META_TOPIC):
+                 run_meta_topic: str = "/" + RUN_META_TOPIC, direct: bool = True):
         from rosbags.rosbag2 import CompressionFormat, CompressionMode, StoragePlugin, Writer
 
         self.path = Path(path)
@@ -158,6 +174,8 @@ class BagRecorder:
         self._last_ns = 0
         self.counts: Dict[str, int] = {name: 0 for name in self._conns}
         self.closed = False
+        #: True when messages are appended to the mcap chunk directly (see module doc)
+        self.direct = bool(direct) and _direct_ok(self._writer, CompressionMode)
         String = ts.types[RUN_META_TYPE]
         self.write(run_meta_topic, ts.serialize_cdr(String(data=meta_json), RUN_META_TYPE))
         self.flush()
@@ -175,9 +193,39 @@ class BagRecorder:
         if t <= self._last_ns:
             t = self._last_ns + 1
         self._last_ns = t
-        self._writer.write(self._conns[topic], t, bytes(data))
+        conn = self._conns[topic]
+        if self.direct:
+            self._append(conn.id, t, data)
+        else:
+            self._writer.write(conn, t, bytes(data))
         self.counts[topic] += 1
         return t
+
+    def _append(self, cid: int, t: int, data) -> None:
+        # what rosbags 0.11 Writer.write + McapWriter.write do for CompressionMode.STORAGE
+        w = self._writer
+        st = w.storage
+        chunk = st.chunk
+        if t < st.message_start_time:
+            st.message_start_time = t
+        if t > st.message_end_time:
+            st.message_end_time = t
+        st.channel_stats[cid] += 1
+        if t < chunk.message_start_time:
+            chunk.message_start_time = t
+        if t > chunk.message_end_time:
+            chunk.message_end_time = t
+        bio = chunk.bio
+        chunk.msgs[cid].append((t, bio.tell()))
+        bio.write(_MSG_HEAD(0x05, 22 + len(data), cid, 0, t, t))
+        bio.write(data)
+        if bio.tell() > _CHUNK_BYTES:
+            st.close_chunk()
+        w.counts[cid] += 1
+        if t < w.min_timestamp:
+            w.min_timestamp = t
+        if t > w.max_timestamp:
+            w.max_timestamp = t
 
     def flush(self) -> None:
         """Close the pending chunk (if any) and flush the file to the OS.
@@ -202,6 +250,20 @@ class BagRecorder:
             return
         self.closed = True
         self._writer.close()
+
+
+def _direct_ok(writer, compression_mode) -> bool:
+    """True if ``writer`` (open) has the rosbags 0.11 mcap writer layout that
+    :meth:`BagRecorder._append` relies on."""
+    st = getattr(writer, "storage", None)
+    chunk = getattr(st, "chunk", None)
+    return (type(st).__name__ == "McapWriter"
+            and getattr(writer, "compression_mode", None) == compression_mode.STORAGE
+            and all(hasattr(writer, a) for a in ("counts", "min_timestamp", "max_timestamp"))
+            and all(hasattr(st, a) for a in ("channel_stats", "close_chunk",
+                                              "message_start_time", "message_end_time"))
+            and all(hasattr(chunk, a) for a in ("bio", "msgs", "message_start_time",
+                                                 "message_end_time")))
 
 
 # --------------------------------------------------------------------------- reading

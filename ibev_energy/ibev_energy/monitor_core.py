@@ -349,6 +349,34 @@ class RunMonitor:
                 self.end_k = self.step_of(stamp)
                 self.end_cycle = str(getattr(msg, "frame_id", "")) or None
                 return None
+        except Rejected as rej:
+            self._reject(topic, rej.reason)
+            return rej
+        return self._file(topic, stamp, values)
+
+    def feed_decoded(self, topic: str, stamp_ns: int, values: Dict[str, float],
+                     log_time_ns: Optional[int] = None) -> Optional[Rejected]:
+        """:meth:`feed` for a loop message already decoded: ``(stamp_ns, values)`` must be
+        what :func:`decode` returns for it (the monitor node's one-pass decoder,
+        :class:`ibev_energy.cdr_fast.FastDecoder`, gives exactly that or declines).
+
+        Raises
+        ------
+        KeyError
+            ``topic`` is not a loop topic (``reference/end`` goes through :meth:`feed`).
+        """
+        if topic not in self.accepted:
+            raise KeyError(f"feed_decoded: {topic!r} is not a loop topic; accepted: "
+                           f"{', '.join(self.accepted)}")
+        if log_time_ns is not None:
+            if self._t_first_ns is None:
+                self._t_first_ns = int(log_time_ns)
+            self._t_last_ns = int(log_time_ns)
+        return self._file(topic, stamp_ns, values)
+
+    def _file(self, topic: str, stamp: int, values: Dict[str, float]) -> Optional[Rejected]:
+        """Align a decoded loop message to its step and keep it (or reject it)."""
+        try:
             if self.origin_ns is None:
                 self.origin_ns = stamp - (self.dt_ns if topic in END_STAMPED else 0)
             k = self.step_of(stamp) - (1 if topic in END_STAMPED else 0)

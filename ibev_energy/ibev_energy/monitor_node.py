@@ -3,9 +3,12 @@
 Thin: parameters -> :class:`MonitorNodeParams`; every contract loop topic, plus
 ``reference/end``, is subscribed **raw** (serialized bytes): the bytes go verbatim into
 the bag (:class:`ibev_energy.bag.BagRecorder`, rosbag2 v9, mcap, zstd chunks) and are
-decoded with the rosbags typestore for the pure core
-(:class:`ibev_energy.monitor_core.RunMonitor`), the same decoder and core ``ibev-analyse``
-replays the bag through, so the bag alone reproduces the report.
+decoded for the pure core (:class:`ibev_energy.monitor_core.RunMonitor`), the core
+``ibev-analyse`` replays the bag through, so the bag alone reproduces the report. A loop
+message is decoded in one pass by :class:`ibev_energy.cdr_fast.FastDecoder`, which returns
+exactly what ``ibev-analyse``'s decoder (rosbags typestore + ``validate.decode``) gives, or
+declines; declined messages (every rejected one, big-endian or odd bytes) and
+``reference/end`` go that reference way (all of them with ``fast_decode`` false).
 
 * ``energy/indices`` (``diagnostic_msgs/DiagnosticArray``, status ``energy``) is published
   every ``publish_period_s`` of wall time (steady clock, also in sim mode) and recorded;
@@ -56,6 +59,7 @@ from rclpy.serialization import serialize_message
 from std_msgs.msg import Header
 
 from ibev_energy import bag as bagio
+from ibev_energy.cdr_fast import FastDecoder
 from ibev_energy.monitor_core import BurstThrottle, MonitorConfig, RunMonitor
 from ibev_msgs_py import contract, convert
 from ibev_msgs_py.jsonio import write_json_atomic
@@ -114,6 +118,10 @@ class MonitorNodeParams:
                                   "steps of plant/energy taken; must not exceed the plant's "
                                   "ack_window_steps", lo=1,
                                   hi=contract.LOOP_QOS.depth - 1, read_only=True)
+    fast_decode: bool = param(True, "decode the loop topics' CDR in one pass "
+                              "(ibev_energy.cdr_fast; same values and rejections); false: "
+                              "rosbags decoder + validate.decode for every message",
+                              read_only=True)
     queue_depth: int = param(0, "history depth of each recorded subscription; 0: the "
                              f"contract's {contract.LOOP_QOS.depth} in sim mode (flow control "
                              f"bounds the lag), {REALTIME_QUEUE_DEPTH} in realtime mode (a "
@@ -176,6 +184,8 @@ class EnergyMonitor(IbevNode):
                                              window_steps=window, scenario=scenario,
                                              trace_points=0))  # plots come from the bag
         self.throttle = BurstThrottle(p.warn_quiet_s)
+        #: one-pass CDR decoder of the loop topics (None: every message the reference way)
+        self.fast: Optional[FastDecoder] = FastDecoder() if p.fast_decode else None
         namespace = self.get_namespace()
         meta = dict(scenario, rate_hz=float(p.rate_hz), time_mode=p.time_mode,
                     origin_ns=origin, window_steps=window, namespace=namespace,
@@ -213,20 +223,27 @@ class EnergyMonitor(IbevNode):
 
     # ------------------------------------------------------------------ input
     def _make_callback(self, name: str, resolved: str, msgtype: str):
-        core, rec = self.core, self.recorder
+        core, rec, fast = self.core, self.recorder, self.fast
         check_end = name in (contract.COMMAND, contract.PLANT_ENERGY, contract.PROFILE_END)
         ack = name == contract.PLANT_ENERGY and self.pub_ack is not None
+        decode = fast.decode if fast is not None and fast.handles(name) else None
 
         def on_raw(raw: bytes) -> None:
             if self._closed:
                 return
             t_ns = rec.write(resolved, raw)
-            msg = bagio.deserialize(raw, msgtype)
-            rej = core.feed(name, msg, log_time_ns=t_ns)
+            got = None if decode is None else decode(name, raw)
+            if got is not None:  # the one-pass decoder's result is decode()'s (cdr_fast)
+                stamp_ns = got[0]
+                rej = core.feed_decoded(name, stamp_ns, got[1], log_time_ns=t_ns)
+            else:  # the reference path: rosbags decoder + validate.decode in feed()
+                msg = bagio.deserialize(raw, msgtype)
+                rej = core.feed(name, msg, log_time_ns=t_ns)
+                stamp_ns = convert.time_to_ns(msg.header.stamp) if ack and rej is None else 0
             if rej is not None:
                 self._warn(name, rej)
             elif ack:
-                self._ack(convert.time_to_ns(msg.header.stamp))
+                self._ack(stamp_ns)
             if check_end and core.is_finished():
                 self._complete()
 

@@ -1,0 +1,419 @@
+"""One-pass decoding of the energy monitor's contract messages from CDR bytes (pure).
+
+The monitor receives every loop message serialized (raw subscriptions). The reference
+path decodes the bytes with the rosbags typestore (:func:`ibev_energy.bag.deserialize`)
+and then checks the message with :func:`ibev_msgs_py.validate.decode` (``strict=False``,
+the monitor's rules): about 14 us per message, ten messages per step, most of the
+monitor's CPU. :class:`FastDecoder` does both in one pass with ``struct`` for the common
+case and *declines* (returns None) everything else, which then goes the reference way
+and gets the reference result, so no rejection and no reason changes:
+
+* Parsing is exact or declined: encapsulation CDR_LE (``00 01``; big-endian is declined),
+  XCDR1 alignment relative to the end of the 4-byte encapsulation header, every field of
+  the type read (so data that rosbags cannot read is declined, not half-read), strings
+  length-prefixed and NUL-terminated UTF-8, at most :data:`MAX_TRAILING` bytes after the
+  last field (rclpy's Fast-CDR appends 8 bytes of padding after an empty trailing float64
+  sequence, see :func:`ibev_energy.bag.deserialize`; longer tails are declined).
+* Values are accepted only where :func:`ibev_msgs_py.validate.decode` accepts them, and
+  then the result is exactly its ``(stamp_ns, values)``: the same keys in the same order,
+  the same floats (``struct`` reads float64 and float32 as rosbags does). A NaN, inf,
+  out-of-range value (:data:`ibev_msgs_py.validate.LIMITS`, read when the decoder is
+  built), inconsistent lengths or an unknown joint makes it decline.
+* ``reference/end`` (once per run, its ``frame_id`` names the cycle) and any topic not in
+  :data:`TYPE_OF` are always declined.
+
+:func:`parse` exposes the plain parse (field tuples) that tests compare field for field
+with rosbags. ``ibev_energy/test/test_cdr_fast.py`` checks both layers against the
+reference on seeded random messages, NaN/inf, empty and long arrays, unicode names and the
+padding case.
+"""
+
+from __future__ import annotations
+
+import struct
+from typing import Any, Callable, Dict, List, Optional, Tuple
+
+from ibev_msgs_py import contract
+from ibev_msgs_py.validate import KNOWN_JOINTS, LIMITS
+
+#: Bytes accepted after the last field (Fast-CDR alignment padding).
+MAX_TRAILING = 8
+#: Contract topics the decoder handles, with their types.
+TYPE_OF = {t.name: t.msg_type for t in contract.loop_topics()}
+
+_NS = 1_000_000_000
+_U32 = struct.Struct("<I").unpack_from
+_TIME = struct.Struct("<iI").unpack_from
+_VEC3 = struct.Struct("<3d").unpack_from
+_TWIST = struct.Struct("<6d").unpack_from
+#: BatteryState after the header: 7 float32, 3 uint8, bool (32 bytes, no padding).
+_BATTERY = struct.Struct("<7f3B?").unpack_from
+_F64: Dict[int, Callable] = {}
+_F32: Dict[int, Callable] = {}
+_CACHED_COUNTS = 64
+
+
+class Decline(Exception):
+    """The bytes are not the exact common case; use the reference path."""
+
+
+def _unpacker(cache: Dict[int, Callable], code: str, n: int) -> Callable:
+    f = cache.get(n)
+    if f is None:
+        f = struct.Struct(f"<{n}{code}").unpack_from
+        if n <= _CACHED_COUNTS:
+            cache[n] = f
+    return f
+
+
+def _string(b: bytes, p: int) -> Tuple[str, int]:
+    """The CDR string at 4-aligned offset ``p`` and the offset after it."""
+    n = _U32(b, p)[0]
+    end = p + 4 + n
+    if n < 1 or end > len(b) or b[end - 1] != 0:
+        raise Decline(f"bad string at offset {p}")
+    return b[p + 4:end - 1].decode(), end
+
+
+def _header(b: bytes) -> Tuple[int, int, str, int]:
+    """``(sec, nanosec, frame_id, offset after it)`` of a message starting with a Header."""
+    if len(b) < 17 or b[0] != 0 or b[1] != 1:
+        raise Decline("not CDR_LE or too short")
+    sec, nsec = _TIME(b, 4)
+    frame, p = _string(b, 12)
+    return sec, nsec, frame, p
+
+
+def _names(b: bytes, p: int) -> Tuple[Tuple[str, ...], int]:
+    p = (p + 3) & -4
+    count = _U32(b, p)[0]
+    p += 4
+    if p + 5 * count > len(b):
+        raise Decline(f"name count {count} does not fit")
+    out: List[str] = []
+    for _ in range(count):
+        s, p = _string(b, (p + 3) & -4)
+        out.append(s)
+    return tuple(out), p
+
+
+def _f64s(b: bytes, p: int) -> Tuple[Tuple[float, ...], int]:
+    p = (p + 3) & -4
+    count = _U32(b, p)[0]
+    p += 4
+    if not count:
+        return (), p
+    p = ((p + 3) & -8) + 4  # 8-aligned relative to the encapsulation header
+    if p + 8 * count > len(b):
+        raise Decline(f"float64 count {count} does not fit")
+    return _unpacker(_F64, "d", count)(b, p), p + 8 * count
+
+
+def _f32s(b: bytes, p: int) -> Tuple[Tuple[float, ...], int]:
+    p = (p + 3) & -4
+    count = _U32(b, p)[0]
+    p += 4
+    if p + 4 * count > len(b):
+        raise Decline(f"float32 count {count} does not fit")
+    return (_unpacker(_F32, "f", count)(b, p) if count else ()), p + 4 * count
+
+
+def _end(b: bytes, p: int) -> None:
+    if not 0 <= len(b) - p <= MAX_TRAILING:
+        raise Decline(f"{len(b) - p} bytes after the last field")
+
+
+def _at8(p: int) -> int:
+    return ((p + 3) & -8) + 4
+
+
+# --------------------------------------------------------------------------- plain parse
+def parse_clock(b: bytes) -> Tuple[int, int]:
+    """``rosgraph_msgs/Clock``: ``(sec, nanosec)``."""
+    if len(b) < 12 or b[0] != 0 or b[1] != 1:
+        raise Decline("not CDR_LE or too short")
+    _end(b, 12)
+    return _TIME(b, 4)
+
+
+def parse_header(b: bytes) -> Tuple[int, int, str]:
+    """``std_msgs/Header``: ``(sec, nanosec, frame_id)``."""
+    sec, nsec, frame, p = _header(b)
+    _end(b, p)
+    return sec, nsec, frame
+
+
+def parse_joint_state(b: bytes) -> Tuple[int, int, str, Tuple[str, ...], Tuple[float, ...],
+                                         Tuple[float, ...], Tuple[float, ...]]:
+    """``sensor_msgs/JointState``: ``(sec, nanosec, frame_id, name, position, velocity,
+    effort)``."""
+    sec, nsec, frame, p = _header(b)
+    names, p = _names(b, p)
+    pos, p = _f64s(b, p)
+    vel, p = _f64s(b, p)
+    eff, p = _f64s(b, p)
+    _end(b, p)
+    return sec, nsec, frame, names, pos, vel, eff
+
+
+def parse_vector3_stamped(b: bytes) -> Tuple[int, int, str, float, float, float]:
+    """``geometry_msgs/Vector3Stamped``: ``(sec, nanosec, frame_id, x, y, z)``."""
+    sec, nsec, frame, p = _header(b)
+    p = _at8(p)
+    x, y, z = _VEC3(b, p)
+    _end(b, p + 24)
+    return sec, nsec, frame, x, y, z
+
+
+def parse_twist_stamped(b: bytes) -> Tuple[Any, ...]:
+    """``geometry_msgs/TwistStamped``: ``(sec, nanosec, frame_id, lx, ly, lz, ax, ay, az)``."""
+    sec, nsec, frame, p = _header(b)
+    p = _at8(p)
+    vals = _TWIST(b, p)
+    _end(b, p + 48)
+    return (sec, nsec, frame) + vals
+
+
+def parse_battery_state(b: bytes) -> Tuple[Any, ...]:
+    """``sensor_msgs/BatteryState``: ``(sec, nanosec, frame_id, voltage, temperature,
+    current, charge, capacity, design_capacity, percentage, power_supply_status,
+    power_supply_health, power_supply_technology, present, cell_voltage, cell_temperature,
+    location, serial_number)``."""
+    sec, nsec, frame, p = _header(b)
+    p = (p + 3) & -4
+    scalars = _BATTERY(b, p)
+    p += 32
+    cell_v, p = _f32s(b, p)
+    cell_t, p = _f32s(b, p)
+    location, p = _string(b, (p + 3) & -4)
+    serial, p = _string(b, (p + 3) & -4)
+    _end(b, p)
+    return (sec, nsec, frame) + scalars + (cell_v, cell_t, location, serial)
+
+
+_PARSERS = {
+    "rosgraph_msgs/msg/Clock": parse_clock,
+    "std_msgs/msg/Header": parse_header,
+    "sensor_msgs/msg/JointState": parse_joint_state,
+    "geometry_msgs/msg/Vector3Stamped": parse_vector3_stamped,
+    "geometry_msgs/msg/TwistStamped": parse_twist_stamped,
+    "sensor_msgs/msg/BatteryState": parse_battery_state,
+}
+
+
+def parse(raw, msgtype: str) -> Tuple[Any, ...]:
+    """Fields of one message of ``msgtype`` in declaration order (nested messages
+    flattened, sequences as tuples).
+
+    Raises
+    ------
+    Decline
+        Not exactly parseable here (big-endian, truncated, bad string, long tail).
+    KeyError
+        ``msgtype`` is not one of the contract types handled here.
+    """
+    fn = _PARSERS[msgtype]
+    try:
+        return fn(bytes(raw))
+    except (struct.error, UnicodeDecodeError) as exc:
+        raise Decline(str(exc)) from None
+
+
+# --------------------------------------------------------------------------- one pass
+def _bounds(kind: str) -> Tuple[float, float]:
+    lo, hi = LIMITS[kind]
+    return float(lo), float(hi)
+
+
+class FastDecoder:
+    """Per-topic one-pass decoders ``raw -> (stamp_ns, values)`` or None (see module doc).
+
+    Holds small per-topic caches (the names block of the last ``JointState`` and what is
+    derived from it), so one instance per monitor; not thread-safe.
+    """
+
+    def __init__(self) -> None:
+        self.declined: Dict[str, int] = {}
+        self._cache: Dict[str, Tuple[int, bytes, Any, int]] = {}
+        lim = {k: _bounds(k) for k in LIMITS}
+        self._lim = lim
+        labelled = self._labelled
+        self._fns: Dict[str, Callable[[str, bytes], Tuple[int, Dict[str, float]]]] = {
+            contract.CLOCK: self._clock,
+            contract.JOINT_STATES: self._joint_states,
+            contract.BATTERY: self._battery,
+            contract.MOTOR: self._motor,
+            contract.VEHICLE_SPEED: self._speed,
+            contract.SPEED_REFERENCE: self._speed,
+            contract.GRADE_REFERENCE: self._grade,
+            contract.COMMAND: self._command,
+            contract.PLANT_ENERGY: labelled,
+            contract.PLANT_STATE: labelled,
+            contract.ESTIMATE: labelled,
+        }
+
+    def handles(self, topic: str) -> bool:
+        """True if :meth:`decode` can accept messages of ``topic`` at all."""
+        return topic in self._fns
+
+    def decode(self, topic: str, raw) -> Optional[Tuple[int, Dict[str, float]]]:
+        """``validate.decode(topic, msg, strict=False)`` of the message in ``raw``, or None.
+
+        None (counted in :attr:`declined`) means: not decided here, decode the reference
+        way; it is returned for every message the reference decoder rejects, and for any
+        bytes not exactly in the common form.
+        """
+        fn = self._fns.get(topic)
+        if fn is not None:
+            try:
+                return fn(topic, raw if type(raw) is bytes else bytes(raw))
+            except (Decline, struct.error, UnicodeDecodeError):
+                pass
+        self.declined[topic] = self.declined.get(topic, 0) + 1
+        return None
+
+    # ------------------------------------------------------------------ types
+    def _clock(self, topic: str, b: bytes):
+        sec, nsec = parse_clock(b)
+        return sec * _NS + nsec, {}
+
+    def _cached_names(self, topic: str, b: bytes, p: int, derive: Callable):
+        """Names at ``p`` (and ``derive(names)``): reparsed only when the bytes change."""
+        c = self._cache.get(topic)
+        if c is not None and c[0] == p and b.startswith(c[1], p):
+            return c[2], c[3]
+        names, end = _names(b, p)
+        extra = derive(names)
+        self._cache[topic] = (p, b[p:end], (names, extra), end)
+        return (names, extra), end
+
+    @staticmethod
+    def _label_prefix(topic: str):
+        # validate._labelled: the paper forms J* of plant/energy may be NaN
+        return ("J",) if topic == contract.PLANT_ENERGY else ()
+
+    def _labelled(self, topic: str, b: bytes):
+        sec, nsec, _, p = _header(b)
+        prefix = self._label_prefix(topic)
+        (names, _), p = self._cached_names(topic, b, p, lambda names: None)
+        pos, p = _f64s(b, p)
+        var, p = _f64s(b, p)
+        _, p = _f64s(b, p)
+        _end(b, p)
+        n = len(names)
+        if len(pos) != n or (var and len(var) != n):
+            raise Decline("lengths")
+        lo, hi = self._lim["labelled"]
+        if pos:
+            s = sum(pos)
+            if not (s - s == 0.0 and min(pos) >= lo and max(pos) <= hi):
+                if not prefix:
+                    raise Decline("value")
+                for name, v in zip(names, pos):
+                    if not (lo <= v <= hi) and not (v != v and name.startswith(prefix)):
+                        raise Decline("value")
+        if var:
+            s = sum(var)
+            if not (s - s == 0.0 and min(var) >= lo and max(var) <= hi):
+                raise Decline("variance")
+        return sec * _NS + nsec, dict(zip(names, pos))
+
+    @staticmethod
+    def _joint_keys(names):
+        if any(n not in KNOWN_JOINTS for n in names):
+            return None
+        return tuple((f"{n}_angle_rad", f"{n}_omega_radps", f"{n}_torque_nm",
+                      n != "motor") for n in names)
+
+    def _joint_states(self, topic: str, b: bytes):
+        sec, nsec, _, p = _header(b)
+        (names, keys), p = self._cached_names(topic, b, p, self._joint_keys)
+        pos, p = _f64s(b, p)
+        vel, p = _f64s(b, p)
+        eff, p = _f64s(b, p)
+        _end(b, p)
+        if keys is None:
+            raise Decline("unknown joint")
+        n = len(names)
+        nan = float("nan")
+        if len(pos) != n:
+            if pos:
+                raise Decline("lengths")
+            pos = (nan,) * n
+        if len(vel) != n:
+            if vel:
+                raise Decline("lengths")
+            vel = (nan,) * n
+        if len(eff) != n:
+            if eff:
+                raise Decline("lengths")
+            eff = (nan,) * n
+        alo, ahi = self._lim["angle_rad"]
+        olo, ohi = self._lim["omega_radps"]
+        tlo, thi = self._lim["torque_nm"]
+        vals: Dict[str, float] = {}
+        for (ka, ko, kt, nan_ok), a, o, t in zip(keys, pos, vel, eff):
+            if not (alo <= a <= ahi or a != a):
+                raise Decline("angle")
+            if not (olo <= o <= ohi or (nan_ok and o != o)):
+                raise Decline("omega")
+            if not (tlo <= t <= thi or t != t):
+                raise Decline("torque")
+            vals[ka] = a
+            vals[ko] = o
+            vals[kt] = t
+        return sec * _NS + nsec, vals
+
+    def _battery(self, topic: str, b: bytes):
+        f = parse_battery_state(b)
+        voltage, temp, current, charge, soc = f[3], f[4], f[5], f[6], f[9]
+        i_b = -current  # the ROS sign flipped to the paper sign (convert.battery_from_msg)
+        lim = self._lim
+        lo, hi = lim["voltage_v"]
+        if not lo <= voltage <= hi:
+            raise Decline("voltage")
+        lo, hi = lim["current_a"]
+        if not lo <= i_b <= hi:
+            raise Decline("current")
+        lo, hi = lim["soc_frac"]
+        if not lo <= soc <= hi:
+            raise Decline("percentage")
+        lo, hi = lim["temp_c"]
+        if not (lo <= temp <= hi or temp != temp):
+            raise Decline("temperature")
+        lo, hi = lim["charge_ah"]
+        if not (lo <= charge <= hi or charge != charge):
+            raise Decline("charge")
+        return f[0] * _NS + f[1], {"v_b_v": voltage, "i_b_a": i_b, "soc_frac": soc,
+                                   "temp_c": temp, "charge_ah": charge}
+
+    def _motor(self, topic: str, b: bytes):
+        sec, nsec, _, x, y, z = parse_vector3_stamped(b)
+        lo, hi = self._lim["current_a"]
+        vlo, vhi = self._lim["voltage_v"]
+        if not (lo <= x <= hi and vlo <= y <= vhi and vlo <= z <= vhi):
+            raise Decline("value")
+        return sec * _NS + nsec, {"i_m_a": x, "v_m_v": y, "v_b_v": z}
+
+    def _command(self, topic: str, b: bytes):
+        sec, nsec, _, x, y, z = parse_vector3_stamped(b)
+        lo, hi = self._lim["duty"]
+        llo, lhi = self._lim["labelled"]
+        if not (lo <= x <= hi and llo <= y <= lhi and llo <= z <= lhi):
+            raise Decline("value")
+        return sec * _NS + nsec, {"u_c": x, "u_unsat": y, "x_i": z}
+
+    def _grade(self, topic: str, b: bytes):
+        sec, nsec, _, x, _, _ = parse_vector3_stamped(b)
+        lo, hi = self._lim["grade_frac"]
+        if not lo <= x <= hi:
+            raise Decline("value")
+        return sec * _NS + nsec, {"grade_frac": x}
+
+    def _speed(self, topic: str, b: bytes):
+        f = parse_twist_stamped(b)
+        x = f[3]
+        lo, hi = self._lim["speed_mps"]
+        if not lo <= x <= hi:
+            raise Decline("value")
+        return f[0] * _NS + f[1], {"speed_mps": x}
