@@ -11,9 +11,13 @@ and gets the reference result, so no rejection and no reason changes:
 * Parsing is exact or declined: encapsulation CDR_LE (``00 01``; big-endian is declined),
   XCDR1 alignment relative to the end of the 4-byte encapsulation header, every field of
   the type read (so data that rosbags cannot read is declined, not half-read), strings
-  length-prefixed and NUL-terminated UTF-8, at most :data:`MAX_TRAILING` bytes after the
-  last field (rclpy's Fast-CDR appends 8 bytes of padding after an empty trailing float64
-  sequence, see :func:`ibev_energy.bag.deserialize`; longer tails are declined).
+  length-prefixed and NUL-terminated UTF-8, and only the padding rclpy's serializer leaves
+  after the last field: Fast-CDR sizes its buffer as if every empty float64 sequence were
+  8-aligned (see :func:`ibev_energy.bag.deserialize`; measured tails of a ``JointState``:
+  4, 8 or 12 bytes with one to three empty sequences, never more), so up to
+  :data:`TAIL_PER_EMPTY_F64` bytes per empty float64 sequence more than
+  :data:`MAX_TRAILING` (rosbags' own tolerance; measured for the other types: 0); longer
+  tails are declined.
 * Values are accepted only where :func:`ibev_msgs_py.validate.decode` accepts them, and
   then the result is exactly its ``(stamp_ns, values)``: the same keys in the same order,
   the same floats (``struct`` reads float64 and float32 as rosbags does). A NaN, inf,
@@ -36,8 +40,10 @@ from typing import Any, Callable, Dict, List, Optional, Tuple
 from ibev_msgs_py import contract
 from ibev_msgs_py.validate import KNOWN_JOINTS, LIMITS
 
-#: Bytes accepted after the last field (Fast-CDR alignment padding).
-MAX_TRAILING = 8
+#: Bytes accepted after the last field of a message without empty float64 sequences.
+MAX_TRAILING = 3
+#: Bytes more accepted per empty float64 sequence (Fast-CDR's pessimistic 8-alignment).
+TAIL_PER_EMPTY_F64 = 8
 #: Contract topics the decoder handles, with their types.
 TYPE_OF = {t.name: t.msg_type for t in contract.loop_topics()}
 
@@ -118,9 +124,15 @@ def _f32s(b: bytes, p: int) -> Tuple[Tuple[float, ...], int]:
     return (_unpacker(_F32, "f", count)(b, p) if count else ()), p + 4 * count
 
 
-def _end(b: bytes, p: int) -> None:
-    if not 0 <= len(b) - p <= MAX_TRAILING:
-        raise Decline(f"{len(b) - p} bytes after the last field")
+def _end(b: bytes, p: int, allowed: int = MAX_TRAILING) -> None:
+    if not 0 <= len(b) - p <= allowed:
+        raise Decline(f"{len(b) - p} bytes after the last field (accepted: {allowed})")
+
+
+def _js_end(b: bytes, p: int, pos, vel, eff) -> None:
+    if len(b) - p > MAX_TRAILING:
+        empty = (not pos) + (not vel) + (not eff)
+        _end(b, p, MAX_TRAILING + TAIL_PER_EMPTY_F64 * empty)
 
 
 def _at8(p: int) -> int:
@@ -152,7 +164,7 @@ def parse_joint_state(b: bytes) -> Tuple[int, int, str, Tuple[str, ...], Tuple[f
     pos, p = _f64s(b, p)
     vel, p = _f64s(b, p)
     eff, p = _f64s(b, p)
-    _end(b, p)
+    _js_end(b, p, pos, vel, eff)
     return sec, nsec, frame, names, pos, vel, eff
 
 
@@ -298,8 +310,8 @@ class FastDecoder:
         (names, _), p = self._cached_names(topic, b, p, lambda names: None)
         pos, p = _f64s(b, p)
         var, p = _f64s(b, p)
-        _, p = _f64s(b, p)
-        _end(b, p)
+        eff, p = _f64s(b, p)
+        _js_end(b, p, pos, var, eff)
         n = len(names)
         if len(pos) != n or (var and len(var) != n):
             raise Decline("lengths")
@@ -331,7 +343,7 @@ class FastDecoder:
         pos, p = _f64s(b, p)
         vel, p = _f64s(b, p)
         eff, p = _f64s(b, p)
-        _end(b, p)
+        _js_end(b, p, pos, vel, eff)
         if keys is None:
             raise Decline("unknown joint")
         n = len(names)
