@@ -194,38 +194,34 @@ class BagRecorder:
             t = self._last_ns + 1
         self._last_ns = t
         conn = self._conns[topic]
-        if self.direct:
-            self._append(conn.id, t, data)
-        else:
+        if not self.direct:
             self._writer.write(conn, t, bytes(data))
-        self.counts[topic] += 1
-        return t
-
-    def _append(self, cid: int, t: int, data) -> None:
-        # what rosbags 0.11 Writer.write + McapWriter.write do for CompressionMode.STORAGE
+            self.counts[topic] += 1
+            return t
+        # direct: what rosbags 0.11 Writer.write + McapWriter.write do (CompressionMode
+        # STORAGE); log times strictly increase here, so every end time is t and a start
+        # time is set by the first message of the file / chunk
+        cid = conn.id
         w = self._writer
         st = w.storage
         chunk = st.chunk
-        if t < st.message_start_time:
-            st.message_start_time = t
-        if t > st.message_end_time:
-            st.message_end_time = t
-        st.channel_stats[cid] += 1
-        if t < chunk.message_start_time:
+        if chunk.message_start_time > t:
             chunk.message_start_time = t
-        if t > chunk.message_end_time:
-            chunk.message_end_time = t
+            if st.message_start_time > t:
+                st.message_start_time = t
+            if w.min_timestamp > t:
+                w.min_timestamp = t
+        chunk.message_end_time = st.message_end_time = w.max_timestamp = t
+        st.channel_stats[cid] += 1
+        w.counts[cid] += 1
         bio = chunk.bio
         chunk.msgs[cid].append((t, bio.tell()))
         bio.write(_MSG_HEAD(0x05, 22 + len(data), cid, 0, t, t))
         bio.write(data)
         if bio.tell() > _CHUNK_BYTES:
             st.close_chunk()
-        w.counts[cid] += 1
-        if t < w.min_timestamp:
-            w.min_timestamp = t
-        if t > w.max_timestamp:
-            w.max_timestamp = t
+        self.counts[topic] += 1
+        return t
 
     def flush(self) -> None:
         """Close the pending chunk (if any) and flush the file to the OS.

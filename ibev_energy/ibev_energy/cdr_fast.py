@@ -50,6 +50,8 @@ TYPE_OF = {t.name: t.msg_type for t in contract.loop_topics()}
 _NS = 1_000_000_000
 _U32 = struct.Struct("<I").unpack_from
 _TIME = struct.Struct("<iI").unpack_from
+_HEAD = struct.Struct("<iII").unpack_from  # stamp and the frame_id length
+_CDR_LE = b"\x00\x01"
 _VEC3 = struct.Struct("<3d").unpack_from
 _TWIST = struct.Struct("<6d").unpack_from
 #: BatteryState after the header: 7 float32, 3 uint8, bool (32 bytes, no padding).
@@ -83,9 +85,11 @@ def _string(b: bytes, p: int) -> Tuple[str, int]:
 
 def _header(b: bytes) -> Tuple[int, int, str, int]:
     """``(sec, nanosec, frame_id, offset after it)`` of a message starting with a Header."""
-    if len(b) < 17 or b[0] != 0 or b[1] != 1:
+    if len(b) < 17 or not b.startswith(_CDR_LE):
         raise Decline("not CDR_LE or too short")
-    sec, nsec = _TIME(b, 4)
+    sec, nsec, n = _HEAD(b, 4)
+    if n == 1 and b[16] == 0:  # the usual empty frame_id
+        return sec, nsec, "", 17
     frame, p = _string(b, 12)
     return sec, nsec, frame, p
 
@@ -142,7 +146,7 @@ def _at8(p: int) -> int:
 # --------------------------------------------------------------------------- plain parse
 def parse_clock(b: bytes) -> Tuple[int, int]:
     """``rosgraph_msgs/Clock``: ``(sec, nanosec)``."""
-    if len(b) < 12 or b[0] != 0 or b[1] != 1:
+    if len(b) < 12 or not b.startswith(_CDR_LE):
         raise Decline("not CDR_LE or too short")
     _end(b, 12)
     return _TIME(b, 4)

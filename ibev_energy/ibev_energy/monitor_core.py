@@ -270,6 +270,8 @@ class RunMonitor:
         self.config = config
         self.dt_ns = config.dt_ns
         self.dt_s = self.dt_ns * 1e-9
+        self._half_dt_ns = self.dt_ns // 2
+        self._quarter_dt_ns = self.dt_ns // 4
         self.window = config.window
         self.origin_ns: Optional[int] = (None if config.origin_ns is None
                                          else int(config.origin_ns))
@@ -380,9 +382,17 @@ class RunMonitor:
     def _file(self, topic: str, stamp: int, values: Dict[str, float]) -> Optional[Rejected]:
         """Align a decoded loop message to its step and keep it (or reject it)."""
         try:
-            if self.origin_ns is None:
-                self.origin_ns = stamp - (self.dt_ns if topic in END_STAMPED else 0)
-            k = self.step_of(stamp) - (1 if topic in END_STAMPED else 0)
+            end_stamped = topic in END_STAMPED
+            origin = self.origin_ns
+            if origin is None:
+                origin = self.origin_ns = stamp - (self.dt_ns if end_stamped else 0)
+            # step_of inline for the usual on-grid stamp; step_of itself raises otherwise
+            half = self._half_dt_ns
+            k, rem = divmod(stamp - origin + half, self.dt_ns)
+            if stamp < origin or abs(rem - half) > self._quarter_dt_ns:
+                k = self.step_of(stamp)
+            if end_stamped:
+                k -= 1
             if k < 0:
                 raise Rejected("stale", f"{topic} stamp {stamp} ns before the first step")
             if k <= self._watermark:
@@ -410,10 +420,18 @@ class RunMonitor:
 
     # ------------------------------------------------------------------ steps
     def _finalise_upto(self, k_max: int) -> None:
-        if k_max <= self._watermark:
+        w = self._watermark
+        if k_max <= w:
             return
-        for k in sorted(j for j in self._pending if j <= k_max):
-            self._finalise(k, self._pending.pop(k))
+        pending = self._pending  # every key is > the watermark (older steps are stale)
+        if k_max - w <= 2 * len(pending) + 8:  # the usual case: the window moves a step
+            for k in range(w + 1, k_max + 1):
+                rec = pending.pop(k, None)
+                if rec is not None:
+                    self._finalise(k, rec)
+        else:  # a jump: only the pending steps, in order
+            for k in sorted(j for j in pending if j <= k_max):
+                self._finalise(k, pending.pop(k))
         self._watermark = k_max
 
     def _finalise(self, k: int, rec: Dict[str, Dict[str, float]]) -> None:
