@@ -56,7 +56,7 @@ def make_node(role: str, steps: int):
     from std_msgs.msg import Header
 
     from ibev_msgs_py import contract as c
-    from ibev_msgs_py.ros import IbevNode, matched_pubs, matched_subs
+    from ibev_msgs_py.ros import IbevNode, matched_subs
 
     dt_ns = c.dt_ns_from_rate(100.0)
     total = WARMUP_STEPS + steps
@@ -251,6 +251,10 @@ def _child(role: str, steps: int, out: str) -> int:
         return holder["n"]
 
     rc = run_nodes([factory], args=[sys.argv[0]])
+    if os.environ.get("IBEV_FLOOR_CPU"):  # diagnostics: CPU of this stand-in, all threads
+        import resource
+        ru = resource.getrusage(resource.RUSAGE_SELF)
+        print(f"floor {role}: cpu {ru.ru_utime + ru.ru_stime:.2f} s", file=sys.stderr)
     if role == "plant" and holder["n"].t_end is not None:
         n = holder["n"]
         Path(out).write_text(json.dumps({"per_step_s": (n.t_end - n.t_start) / steps}))

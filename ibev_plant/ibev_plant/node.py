@@ -65,7 +65,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass
-from typing import Any, Dict, List, Optional, Sequence, Tuple
+from typing import Any, Callable, Dict, Iterator, List, Optional, Sequence, Tuple
 
 import numpy as np
 from geometry_msgs.msg import TwistStamped, Vector3Stamped
@@ -218,11 +218,14 @@ def output_kind_of(core: Any) -> str:
 
 
 def sample_msgs(stamp_ns: int, m: Any, output_kind: str, capacity_ah: float,
-                state_labels: Sequence[str], state: np.ndarray,
-                outs: Optional[Dict[str, Any]] = None) -> List[Tuple[str, Any]]:
+                state_labels: Sequence[str], state: Callable[[], np.ndarray],
+                outs: Optional[Dict[str, Any]] = None) -> Iterator[Tuple[str, Any]]:
     """The step's contract messages from one ``Measurement`` (topic, message) in publish order.
 
-    ``outs`` (topic -> message of an earlier call) are refilled instead of built anew.
+    A generator, ``plant/joint_states`` first: the estimator's input goes out before the
+    other messages are even built (the lock-step waits on it). ``state()`` gives the true
+    state in ``state_labels`` order (called for the last message only). ``outs`` (topic ->
+    message of an earlier call) are refilled instead of built anew.
 
     The measured output y (noisy when noise is on) is the motor joint's velocity for speed
     models and its effort for torque models; the other joint fields are the true values.
@@ -241,20 +244,17 @@ def sample_msgs(stamp_ns: int, m: Any, output_kind: str, capacity_ah: float,
         vel.append(omega_d)
         eff.append(nan)
     o = {} if outs is None else outs
-    js = convert.joint_states_to_msg(stamp_ns, names, pos, vel, eff,
-                                     out=o.get(contract.JOINT_STATES))
-    return [
-        (contract.JOINT_STATES, js),
-        (contract.BATTERY, convert.battery_to_msg(stamp_ns, m.v_b_v, m.i_b_a, m.soc_frac,
-                                                  capacity_ah, getattr(m, "temp_c", nan),
-                                                  out=o.get(contract.BATTERY))),
-        (contract.MOTOR, convert.motor_to_msg(stamp_ns, m.i_m_a, m.v_m_v, m.v_b_v,
-                                              out=o.get(contract.MOTOR))),
-        (contract.VEHICLE_SPEED, convert.speed_to_msg(stamp_ns, m.speed_mps,
-                                                      out=o.get(contract.VEHICLE_SPEED))),
-        (contract.PLANT_STATE, convert.labelled_to_msg(stamp_ns, state_labels, state,
-                                                       out=o.get(contract.PLANT_STATE))),
-    ]
+    yield contract.JOINT_STATES, convert.joint_states_to_msg(
+        stamp_ns, names, pos, vel, eff, out=o.get(contract.JOINT_STATES))
+    yield contract.BATTERY, convert.battery_to_msg(
+        stamp_ns, m.v_b_v, m.i_b_a, m.soc_frac, capacity_ah, getattr(m, "temp_c", nan),
+        out=o.get(contract.BATTERY))
+    yield contract.MOTOR, convert.motor_to_msg(stamp_ns, m.i_m_a, m.v_m_v, m.v_b_v,
+                                               out=o.get(contract.MOTOR))
+    yield contract.VEHICLE_SPEED, convert.speed_to_msg(stamp_ns, m.speed_mps,
+                                                       out=o.get(contract.VEHICLE_SPEED))
+    yield contract.PLANT_STATE, convert.labelled_to_msg(stamp_ns, state_labels, state(),
+                                                        out=o.get(contract.PLANT_STATE))
 
 
 class PlantNode(IbevNode):
@@ -323,6 +323,7 @@ class PlantNode(IbevNode):
             (contract.MOTOR, Vector3Stamped), (contract.VEHICLE_SPEED, TwistStamped),
             (contract.PLANT_STATE, JointState), (contract.PLANT_ENERGY, JointState),
             (contract.CLOCK, Clock))}
+        self._energy_due: Optional[Any] = None  # plant/energy deferred behind the next step
         self.sub_cmd = self.sub(Vector3Stamped, contract.COMMAND, self._on_command)
         self.sub_end = self.sub(Header, contract.PROFILE_END, self._on_end)
         self.sub_grade = (self.sub(Vector3Stamped, contract.GRADE_REFERENCE, self._on_grade)
@@ -447,24 +448,41 @@ class PlantNode(IbevNode):
             self.create_timer(self.dt_ns * 1e-9, self.guard(self._on_tick))
 
     def _publish_step(self, k: int) -> None:
+        """Publish step k: what the lock-step waits for first (``plant/joint_states`` for
+        the estimator, ``clock`` for the profile), then the deferred ``plant/energy`` of
+        step k-1, then the samples only the energy monitor takes."""
         self.k = k
         stamp = self._stamp(k)
+        msgs = sample_msgs(stamp, self.core.measure(), self.output_kind, self.capacity_ah,
+                           self.state_labels, self._true_state, outs=self._outs)
+        name, msg = next(msgs)  # plant/joint_states
+        self.pubs[name].publish(msg)
         if self.pub_clock is not None:
             self.pub_clock.publish(convert.clock_to_msg(stamp, out=self._outs[contract.CLOCK]))
-        m = self.core.measure()
-        state = np.asarray(self.core.state_as(list(self.state_labels)), dtype=np.float64)
-        for name, msg in sample_msgs(stamp, m, self.output_kind, self.capacity_ah,
-                                     self.state_labels, state, outs=self._outs):
+        self._publish_energy()
+        for name, msg in msgs:
             self.pubs[name].publish(msg)
 
-    def _integrate(self, u: float, grade: float, hold: bool = True) -> None:
+    def _true_state(self) -> np.ndarray:
+        return np.asarray(self.core.state_as(list(self.state_labels)), dtype=np.float64)
+
+    def _integrate(self, u: float, grade: float, hold: bool = True,
+                   defer_energy: bool = False) -> None:
+        """Integrate step k with ``u``; ``plant/energy`` (stamped t_{k+1}) goes out now, or
+        with ``defer_energy`` right after the critical messages of step k+1."""
         self.core.step(u, grade_frac=grade)
         self._grade_held = grade
         if hold:  # the safe command is not a command to hold after recovery
             self.u_valid = u
-        self.pubs[contract.PLANT_ENERGY].publish(
-            convert.energy_to_msg(self._stamp(self.k + 1), self.core.energy,
-                                  out=self._outs[contract.PLANT_ENERGY]))
+        self._energy_due = convert.energy_to_msg(self._stamp(self.k + 1), self.core.energy,
+                                                 out=self._outs[contract.PLANT_ENERGY])
+        if not defer_energy:
+            self._publish_energy()
+
+    def _publish_energy(self) -> None:
+        if self._energy_due is not None:
+            msg, self._energy_due = self._energy_due, None
+            self.pubs[contract.PLANT_ENERGY].publish(msg)
 
     def _try_advance(self) -> None:
         if self.pending_u is None or self.k < 0:
@@ -477,7 +495,8 @@ class PlantNode(IbevNode):
         else:
             grade = 0.0
         u, self.pending_u = self.pending_u, None
-        self._integrate(u, grade)
+        go_on = not self._is_last(self.k) and not self._ack_blocks(self.k + 1)
+        self._integrate(u, grade, defer_energy=go_on)
         if self._is_last(self.k):
             self._end()
         elif self._ack_blocks(self.k + 1):
