@@ -9,10 +9,16 @@ In one run:
 2. the wall time of ``scripts/run_cycle.sh --cycle wltc3b --rate-hz 100`` in both modes
    (the nodes' time, from start of the first node to the end of the last, as the script
    reports it in run.log: "nodes done in X s");
-3. the ratios run time / bare bound. Targets: each within 1.5.
+3. the contract floor (``benchmarks/ros_floor.py``): the contract's own lock-step traffic
+   per step (10 publications, 16 deliveries: clock, five plant samples, reference, estimate,
+   command, energy, the monitor taking all of them raw) between five bare stand-in nodes,
+   in both modes, as seconds for the same number of steps;
+4. the ratios run time / bare bound (targets: each within 1.5), run time / contract floor,
+   and contract floor / bare bound (what no implementation of this contract can beat).
 
 The last line printed is one JSON object with ring_processes_s, ring_composed_s,
-wltc_processes_s, wltc_composed_s, ratio_processes, ratio_composed (and the details).
+wltc_processes_s, wltc_composed_s, ratio_processes, ratio_composed, floor_processes_s,
+floor_composed_s, ratio_floor_processes, ratio_floor_composed (and the details).
 
 Usage::
 
@@ -35,6 +41,8 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 PY = sys.executable
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import ros_floor  # noqa: E402  (benchmarks/ is not a package)
 
 
 def _ring_node(index: int, trips: int, domain_in_process: bool = False):
@@ -174,6 +182,8 @@ def run_cycle(mode: str, cycle: str, rate_hz: float, out: Path):
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--trips", type=int, default=3000, help="ring round trips measured")
+    ap.add_argument("--floor-steps", type=int, default=3000,
+                    help="timed steps of the contract floor")
     ap.add_argument("--cycle", default="wltc3b")
     ap.add_argument("--rate-hz", type=float, default=100.0)
     ap.add_argument("--skip-runs", action="store_true", help="only the ring bounds")
@@ -203,6 +213,15 @@ def main(argv=None) -> int:
     print(f"bare ring, median round trip: composed {med_c * 1e3:.3f} ms, "
           f"processes {med_p * 1e3:.3f} ms -> bounds for {n_steps} steps: "
           f"{result['ring_composed_s']:.1f} s, {result['ring_processes_s']:.1f} s", flush=True)
+    for mode, f in (("composed", ros_floor.floor_composed),
+                    ("processes", ros_floor.floor_processes)):
+        per_step = f(a.floor_steps, domain)
+        result[f"floor_step_{mode}_ms"] = per_step * 1e3
+        result[f"floor_{mode}_s"] = per_step * n_steps
+        result[f"floor_over_ring_{mode}"] = result[f"floor_{mode}_s"] / result[f"ring_{mode}_s"]
+        print(f"contract floor, {mode}: {per_step * 1e3:.3f} ms per step -> "
+              f"{result[f'floor_{mode}_s']:.1f} s for {n_steps} steps = "
+              f"{result[f'floor_over_ring_{mode}']:.2f} x the bare bound", flush=True)
     if not a.skip_runs:
         with tempfile.TemporaryDirectory(prefix="ibev-bench-") as tmp:
             for mode in ("composed", "processes"):
@@ -213,10 +232,13 @@ def main(argv=None) -> int:
                 result[f"wltc_{mode}_s"] = wall
                 ratio = wall / result[f"ring_{mode}_s"]
                 result[f"ratio_{mode}"] = ratio
+                result[f"ratio_floor_{mode}"] = wall / result[f"floor_{mode}_s"]
                 result[f"peak_rss_{mode}_flat_mb"] = rss_flat
                 result[f"peak_rss_{mode}_{a.cycle}_mb"] = rss
                 print(f"{a.cycle} via run_cycle.sh --mode {mode}: {wall:.1f} s "
-                      f"= {ratio:.2f} x its bare bound; peak RSS of its largest process "
+                      f"= {ratio:.2f} x its bare bound, "
+                      f"{result[f'ratio_floor_{mode}']:.2f} x the contract floor; "
+                      f"peak RSS of its largest process "
                       f"{rss:.0f} MiB (flat, {n_flat} steps: {rss_flat:.0f} MiB)", flush=True)
     result["peak_rss_benchmark_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
     print(f"peak RSS of this script: {result['peak_rss_benchmark_mb']:.0f} MiB", flush=True)
