@@ -293,29 +293,44 @@ class FastDecoder:
         sec, nsec = parse_clock(b)
         return sec * _NS + nsec, {}
 
-    def _cached_names(self, topic: str, b: bytes, p: int, derive: Callable):
-        """Names at ``p`` (and ``derive(names)``): reparsed only when the bytes change."""
+    def _js(self, topic: str, b: bytes, derive: Callable):
+        """A ``JointState``: ``(stamp_ns, names, derive(names), position, velocity,
+        effort)``; the names (and what is derived from them) are reparsed only when their
+        bytes change (they are the same every step)."""
+        sec, nsec, _, p = _header(b)
         c = self._cache.get(topic)
         if c is not None and c[0] == p and b.startswith(c[1], p):
-            return c[2], c[3]
-        names, end = _names(b, p)
-        extra = derive(names)
-        self._cache[topic] = (p, b[p:end], (names, extra), end)
-        return (names, extra), end
+            names, extra, p = c[2], c[3], c[4]
+        else:
+            names, end = _names(b, p)
+            extra = derive(names)
+            self._cache[topic] = (p, b[p:end], names, extra, end)
+            p = end
+        size = len(b)
+        out = []
+        for _ in range(3):  # position, velocity, effort
+            p = (p + 3) & -4
+            count = _U32(b, p)[0]
+            p += 4
+            if count:
+                p = ((p + 3) & -8) + 4  # 8-aligned relative to the encapsulation header
+                if p + 8 * count > size:
+                    raise Decline(f"float64 count {count} does not fit")
+                out.append((_F64.get(count) or _unpacker(_F64, "d", count))(b, p))
+                p += 8 * count
+            else:
+                out.append(())
+        pos, vel, eff = out
+        if size - p > MAX_TRAILING:
+            _js_end(b, p, pos, vel, eff)
+        return sec * _NS + nsec, names, extra, pos, vel, eff
 
     @staticmethod
-    def _label_prefix(topic: str):
-        # validate._labelled: the paper forms J* of plant/energy may be NaN
-        return ("J",) if topic == contract.PLANT_ENERGY else ()
+    def _no_extra(names):
+        return None
 
     def _labelled(self, topic: str, b: bytes):
-        sec, nsec, _, p = _header(b)
-        prefix = self._label_prefix(topic)
-        (names, _), p = self._cached_names(topic, b, p, lambda names: None)
-        pos, p = _f64s(b, p)
-        var, p = _f64s(b, p)
-        eff, p = _f64s(b, p)
-        _js_end(b, p, pos, var, eff)
+        stamp, names, _, pos, var, _ = self._js(topic, b, self._no_extra)
         n = len(names)
         if len(pos) != n or (var and len(var) != n):
             raise Decline("lengths")
@@ -323,16 +338,17 @@ class FastDecoder:
         if pos:
             s = sum(pos)
             if not (s - s == 0.0 and min(pos) >= lo and max(pos) <= hi):
-                if not prefix:
+                # validate._labelled: the paper forms J* of plant/energy may be NaN
+                if topic != contract.PLANT_ENERGY:
                     raise Decline("value")
                 for name, v in zip(names, pos):
-                    if not (lo <= v <= hi) and not (v != v and name.startswith(prefix)):
+                    if not (lo <= v <= hi) and not (v != v and name.startswith("J")):
                         raise Decline("value")
         if var:
             s = sum(var)
             if not (s - s == 0.0 and min(var) >= lo and max(var) <= hi):
                 raise Decline("variance")
-        return sec * _NS + nsec, dict(zip(names, pos))
+        return stamp, dict(zip(names, pos))
 
     @staticmethod
     def _joint_keys(names):
@@ -342,12 +358,7 @@ class FastDecoder:
                       n != "motor") for n in names)
 
     def _joint_states(self, topic: str, b: bytes):
-        sec, nsec, _, p = _header(b)
-        (names, keys), p = self._cached_names(topic, b, p, self._joint_keys)
-        pos, p = _f64s(b, p)
-        vel, p = _f64s(b, p)
-        eff, p = _f64s(b, p)
-        _js_end(b, p, pos, vel, eff)
+        stamp, names, keys, pos, vel, eff = self._js(topic, b, self._joint_keys)
         if keys is None:
             raise Decline("unknown joint")
         n = len(names)
@@ -378,7 +389,7 @@ class FastDecoder:
             vals[ka] = a
             vals[ko] = o
             vals[kt] = t
-        return sec * _NS + nsec, vals
+        return stamp, vals
 
     def _battery(self, topic: str, b: bytes):
         f = parse_battery_state(b)
