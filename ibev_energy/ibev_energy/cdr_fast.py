@@ -143,6 +143,25 @@ def _at8(p: int) -> int:
     return ((p + 3) & -8) + 4
 
 
+def _layout(p: int, counts: Tuple[int, int, int]):
+    """One ``struct`` layout of three float64 sequences of ``counts`` starting at ``p``:
+    ``(end offset, unpack_from, counts, slice of each sequence)``; the count of a sequence
+    is the item just before its slice."""
+    fmt, idx, slices = "<", 0, []
+    for count in counts:
+        q = (p + 3) & -4
+        fmt += "x" * (q - p) + "I"
+        p = q + 4
+        idx += 1
+        if count:
+            q = ((p + 3) & -8) + 4
+            fmt += "x" * (q - p) + f"{count}d"
+            p = q + 8 * count
+        slices.append(slice(idx, idx + count))
+        idx += count
+    return (p, struct.Struct(fmt).unpack_from, tuple(counts)) + tuple(slices)
+
+
 # --------------------------------------------------------------------------- plain parse
 def parse_clock(b: bytes) -> Tuple[int, int]:
     """``rosgraph_msgs/Clock``: ``(sec, nanosec)``."""
@@ -295,18 +314,30 @@ class FastDecoder:
 
     def _js(self, topic: str, b: bytes, derive: Callable):
         """A ``JointState``: ``(stamp_ns, names, derive(names), position, velocity,
-        effort)``; the names (and what is derived from them) are reparsed only when their
-        bytes change (they are the same every step)."""
+        effort)``. The names (and what is derived from them) are reparsed only when their
+        bytes change, and the three float64 sequences after them are read with one
+        ``struct`` layout while their counts stay those of the last message (both are the
+        same every step); a count that differs is read the general way."""
         sec, nsec, _, p = _header(b)
         c = self._cache.get(topic)
         if c is not None and c[0] == p and b.startswith(c[1], p):
-            names, extra, p = c[2], c[3], c[4]
+            names, extra, p, layout = c[2], c[3], c[4], c[5]
+            size = len(b)
+            if layout is not None and size >= layout[0]:
+                need, unpack, counts, sl_pos, sl_vel, sl_eff = layout
+                v = unpack(b, p)
+                if (v[sl_pos.start - 1], v[sl_vel.start - 1], v[sl_eff.start - 1]) == counts:
+                    pos, vel, eff = v[sl_pos], v[sl_vel], v[sl_eff]
+                    if size - need > MAX_TRAILING:
+                        _js_end(b, need, pos, vel, eff)
+                    return sec * _NS + nsec, names, extra, pos, vel, eff
         else:
             names, end = _names(b, p)
             extra = derive(names)
-            self._cache[topic] = (p, b[p:end], names, extra, end)
+            c = self._cache[topic] = [p, b[p:end], names, extra, end, None]
             p = end
         size = len(b)
+        start = p
         out = []
         for _ in range(3):  # position, velocity, effort
             p = (p + 3) & -4
@@ -323,6 +354,8 @@ class FastDecoder:
         pos, vel, eff = out
         if size - p > MAX_TRAILING:
             _js_end(b, p, pos, vel, eff)
+        if sum(map(len, out)) <= _CACHED_COUNTS:
+            c[5] = _layout(start, tuple(map(len, out)))
         return sec * _NS + nsec, names, extra, pos, vel, eff
 
     @staticmethod

@@ -283,6 +283,8 @@ def test_decode_equals_the_reference_or_declines_exactly_its_rejections(topic):
         raw = serialize_message(rand_message(rng, topic))
         ref = reference(topic, raw, msgtype)
         got = dec.decode(topic, raw)
+        # the same bytes again: the names cache and the sequence layout hit now
+        assert same(dec.decode(topic, raw), got)
         if isinstance(ref, Rejected):
             assert got is None, (topic, ref, got)
             rejected += 1
@@ -294,7 +296,7 @@ def test_decode_equals_the_reference_or_declines_exactly_its_rejections(topic):
             accepted += 1
     # the corpus exercises both sides
     assert accepted >= 40 and (rejected >= 20 or topic == contract.CLOCK), (accepted, rejected)
-    assert dec.declined.get(topic, 0) == rejected
+    assert dec.declined.get(topic, 0) == 2 * rejected
 
 
 def test_reference_end_and_unknown_topics_are_declined():
@@ -309,21 +311,50 @@ def test_reference_end_and_unknown_topics_are_declined():
 def test_the_names_cache_follows_changed_names():
     dec = cdr_fast.FastDecoder()
     t = contract.PLANT_STATE
-    a = serialize_message(JointState(name=["i_m_a", "soc_frac"], position=[1.0, 0.5]))
-    b = serialize_message(JointState(name=["i_m_b", "soc_frac"], position=[2.0, 0.25]))
-    c = serialize_message(JointState(header=Header(frame_id="abcd"),
-                                     name=["i_m_a", "soc_frac"], position=[3.0, 0.75]))
+    js = "sensor_msgs/msg/JointState"
+    a = _typestore_bytes(JointState(name=["i_m_a", "soc_frac"], position=[1.0, 0.5]), js)
+    b = _typestore_bytes(JointState(name=["i_m_b", "soc_frac"], position=[2.0, 0.25]), js)
+    c = _typestore_bytes(JointState(header=Header(frame_id="abcd"),
+                                    name=["i_m_a", "soc_frac"], position=[3.0, 0.75]), js)
     assert dec.decode(t, a)[1] == {"i_m_a": 1.0, "soc_frac": 0.5}
     assert dec.decode(t, a)[1] == {"i_m_a": 1.0, "soc_frac": 0.5}
     assert dec.decode(t, b)[1] == {"i_m_b": 2.0, "soc_frac": 0.25}
     assert dec.decode(t, c)[1] == {"i_m_a": 3.0, "soc_frac": 0.75}
     # joint names: a cached good set, then an unknown joint in the same byte length
     j = contract.JOINT_STATES
-    good = serialize_message(JointState(name=["motor"], position=[0.0], velocity=[1.0]))
-    bad = serialize_message(JointState(name=["rotom"], position=[0.0], velocity=[1.0]))
+    good = _typestore_bytes(JointState(name=["motor"], position=[0.0], velocity=[1.0]), js)
+    bad = _typestore_bytes(JointState(name=["rotom"], position=[0.0], velocity=[1.0]), js)
     assert dec.decode(j, good)[1]["motor_omega_radps"] == 1.0
     assert dec.decode(j, bad) is None
     assert isinstance(reference(j, bad, "sensor_msgs/msg/JointState"), Rejected)
+
+
+@pytest.mark.parametrize("topic", [contract.ESTIMATE, contract.JOINT_STATES])
+def test_the_layout_cache_follows_changed_counts(topic):
+    dec = cdr_fast.FastDecoder()
+    names = ["motor", "wheel"]
+    seq = [([1.0, 2.0], [], []), ([1.0, 2.0], [3.0, 4.0], []), ([5.0, 6.0], [], []),
+           ([], [], []), ([1.0, 2.0], [3.0, 4.0], [5.0, 6.0]), ([1.0, 2.0], [3.0], []),
+           ([7.0, 8.0], [9.0, 1.0], [2.0, 3.0]), ([7.0, 8.0], [9.0, 1.0], [2.0, 3.0])]
+    reads = []
+    spy = cdr_fast._names
+    try:  # count the names parses: the cache must hit
+        cdr_fast._names = lambda b, p: reads.append(p) or spy(b, p)
+        for pos, vel, eff in seq:
+            # rosbags' encoding: zero padding (rclpy's padding bytes vary from message to
+            # message, which only costs a names cache miss)
+            raw = _typestore_bytes(JointState(name=names, position=pos, velocity=vel,
+                                              effort=eff), "sensor_msgs/msg/JointState")
+            ref = reference(topic, raw, "sensor_msgs/msg/JointState")
+            got = dec.decode(topic, raw)
+            if isinstance(ref, Rejected):
+                assert got is None
+            else:
+                assert same(got, ref), (pos, vel, eff, got, ref)
+    finally:
+        cdr_fast._names = spy
+    assert len(reads) == 1
+    assert dec.declined  # some of these are rejected (lengths, NaN motor velocity)
 
 
 def test_synthetic_run_is_decoded_without_a_decline():
