@@ -302,8 +302,8 @@ class FastDecoder:
         if fn is not None:
             try:
                 return fn(topic, raw if type(raw) is bytes else bytes(raw))
-            except (Decline, struct.error, UnicodeDecodeError):
-                pass
+            except (Decline, struct.error, UnicodeDecodeError, IndexError, ValueError):
+                pass  # the reference path decides (and raises, if it must)
         self.declined[topic] = self.declined.get(topic, 0) + 1
         return None
 

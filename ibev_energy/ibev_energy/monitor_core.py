@@ -90,6 +90,7 @@ RPM_PER_RADPS = 60.0 / (2.0 * math.pi)
 LOOP_TOPICS = tuple(t.name for t in contract.loop_topics())
 #: Topics whose step is the stamp minus one period (stamped at the end of the interval).
 END_STAMPED = (contract.PLANT_ENERGY,)
+_PLANT_ENERGY = contract.PLANT_ENERGY
 
 
 # --------------------------------------------------------------------------- decoding
@@ -410,8 +411,11 @@ class RunMonitor:
         self._last_k[topic] = k
         self._recent[topic].append(k)
         self.accepted[topic] += 1
-        self._pending.setdefault(k, {})[topic] = values
-        if topic == contract.PLANT_ENERGY and k > self.plant_energy_k:
+        rec = self._pending.get(k)
+        if rec is None:
+            rec = self._pending[k] = {}
+        rec[topic] = values
+        if topic == _PLANT_ENERGY and k > self.plant_energy_k:
             self.plant_energy, self.plant_energy_k = values, k
         if k > self._newest_k:
             self._newest_k = k
