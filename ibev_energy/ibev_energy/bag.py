@@ -8,10 +8,11 @@ Writing (:class:`BagRecorder`)
 * Serialized bytes are written exactly as received (``raw=True`` subscriptions): no
   re-serialisation.
 * Per message, :meth:`BagRecorder.write` appends the mcap Message record to the rosbags
-  mcap writer's pending chunk itself (one ``struct.pack`` and two writes, about 4x cheaper
-  than ``Writer.write``), keeping every counter the writer's ``close`` reads; the file is
-  byte for byte what ``Writer.write`` writes (``test_cdr_fast.py`` compares them). A
-  rosbags whose writer does not look like 0.11's falls back to ``Writer.write``.
+  mcap writer's pending chunk itself (one ``struct.pack`` and two writes; measured 1.3
+  instead of 3.3 us per message, ``benchmarks/monitor_path.py``), keeping every counter
+  the writer's ``close`` reads; the file is byte for byte what ``Writer.write`` writes
+  (``test_cdr_fast.py`` compares them). A rosbags whose writer does not look like 0.11's
+  falls back to ``Writer.write``; so does ``BagRecorder(direct=False)``.
 * Streaming: rosbags holds one pending chunk in memory (closed at 1 MiB); :meth:`flush`
   closes the pending chunk and flushes the file, and the monitor calls it once a second,
   so memory does not grow with the run and a killed recorder loses at most the last

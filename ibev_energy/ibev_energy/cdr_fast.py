@@ -3,8 +3,9 @@
 The monitor receives every loop message serialized (raw subscriptions). The reference
 path decodes the bytes with the rosbags typestore (:func:`ibev_energy.bag.deserialize`)
 and then checks the message with :func:`ibev_msgs_py.validate.decode` (``strict=False``,
-the monitor's rules): about 14 us per message, ten messages per step, most of the
-monitor's CPU. :class:`FastDecoder` does both in one pass with ``struct`` for the common
+the monitor's rules): about 14 us per message (``benchmarks/monitor_path.py``: 8.7 us
+rosbags + 5.0 us feed), ten messages per step, most of the monitor's Python time; this
+takes about 2 us. :class:`FastDecoder` does both in one pass with ``struct`` for the common
 case and *declines* (returns None) everything else, which then goes the reference way
 and gets the reference result, so no rejection and no reason changes:
 

@@ -7,8 +7,8 @@ decoded for the pure core (:class:`ibev_energy.monitor_core.RunMonitor`), the co
 ``ibev-analyse`` replays the bag through, so the bag alone reproduces the report. A loop
 message is decoded in one pass by :class:`ibev_energy.cdr_fast.FastDecoder`, which returns
 exactly what ``ibev-analyse``'s decoder (rosbags typestore + ``validate.decode``) gives, or
-declines; declined messages (every rejected one, big-endian or odd bytes) and
-``reference/end`` go that reference way (all of them with ``fast_decode`` false).
+declines; declined messages (every one that decoding rejects, big-endian or odd bytes)
+and ``reference/end`` go that reference way (all of them with ``fast_decode`` false).
 
 * ``energy/indices`` (``diagnostic_msgs/DiagnosticArray``, status ``energy``) is published
   every ``publish_period_s`` of wall time (steady clock, also in sim mode) and recorded;
