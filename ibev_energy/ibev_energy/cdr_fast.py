@@ -57,6 +57,12 @@ _VEC3 = struct.Struct("<3d").unpack_from
 _TWIST = struct.Struct("<6d").unpack_from
 #: BatteryState after the header: 7 float32, 3 uint8, bool (32 bytes, no padding).
 _BATTERY = struct.Struct("<7f3B?").unpack_from
+#: ... followed by the usual rest: no cell voltages or temperatures (two counts 0), empty
+#: location and serial number (length 1, NUL, padding, length 1, NUL): 53 bytes.
+_BATTERY_USUAL = struct.Struct("<7f3B?IIIB3xIB").unpack_from
+_BATTERY_USUAL_SIZE = struct.calcsize("<7f3B?IIIB3xIB")
+_BATTERY_USUAL_TAIL = (0, 0, 1, 0, 1, 0)
+_F64_1 = struct.Struct("<d").unpack_from
 _F64: Dict[int, Callable] = {}
 _F32: Dict[int, Callable] = {}
 _CACHED_COUNTS = 64
@@ -161,6 +167,14 @@ def _layout(p: int, counts: Tuple[int, int, int]):
         slices.append(slice(idx, idx + count))
         idx += count
     return (p, struct.Struct(fmt).unpack_from, tuple(counts)) + tuple(slices)
+
+
+def _vector3(b: bytes) -> Tuple[int, int, float, float, float]:
+    sec, nsec, _, p = _header(b)
+    p = _at8(p)
+    _end(b, p + 24)
+    x, y, z = _VEC3(b, p)
+    return sec, nsec, x, y, z
 
 
 # --------------------------------------------------------------------------- plain parse
@@ -426,8 +440,18 @@ class FastDecoder:
         return stamp, vals
 
     def _battery(self, topic: str, b: bytes):
-        f = parse_battery_state(b)
-        voltage, temp, current, charge, soc = f[3], f[4], f[5], f[6], f[9]
+        sec, nsec, _, p = _header(b)
+        p = (p + 3) & -4
+        f = None
+        if len(b) - p >= _BATTERY_USUAL_SIZE:
+            f = _BATTERY_USUAL(b, p)
+            if f[11:] == _BATTERY_USUAL_TAIL:  # no cells, empty location and serial number
+                _end(b, p + _BATTERY_USUAL_SIZE)
+            else:
+                f = None
+        if f is None:
+            f = parse_battery_state(b)[3:]
+        voltage, temp, current, charge, soc = f[0], f[1], f[2], f[3], f[6]
         i_b = -current  # the ROS sign flipped to the paper sign (convert.battery_from_msg)
         lim = self._lim
         lo, hi = lim["voltage_v"]
@@ -445,11 +469,11 @@ class FastDecoder:
         lo, hi = lim["charge_ah"]
         if not (lo <= charge <= hi or charge != charge):
             raise Decline("charge")
-        return f[0] * _NS + f[1], {"v_b_v": voltage, "i_b_a": i_b, "soc_frac": soc,
-                                   "temp_c": temp, "charge_ah": charge}
+        return sec * _NS + nsec, {"v_b_v": voltage, "i_b_a": i_b, "soc_frac": soc,
+                                  "temp_c": temp, "charge_ah": charge}
 
     def _motor(self, topic: str, b: bytes):
-        sec, nsec, _, x, y, z = parse_vector3_stamped(b)
+        sec, nsec, x, y, z = _vector3(b)
         lo, hi = self._lim["current_a"]
         vlo, vhi = self._lim["voltage_v"]
         if not (lo <= x <= hi and vlo <= y <= vhi and vlo <= z <= vhi):
@@ -457,7 +481,7 @@ class FastDecoder:
         return sec * _NS + nsec, {"i_m_a": x, "v_m_v": y, "v_b_v": z}
 
     def _command(self, topic: str, b: bytes):
-        sec, nsec, _, x, y, z = parse_vector3_stamped(b)
+        sec, nsec, x, y, z = _vector3(b)
         lo, hi = self._lim["duty"]
         llo, lhi = self._lim["labelled"]
         if not (lo <= x <= hi and llo <= y <= lhi and llo <= z <= lhi):
@@ -465,16 +489,18 @@ class FastDecoder:
         return sec * _NS + nsec, {"u_c": x, "u_unsat": y, "x_i": z}
 
     def _grade(self, topic: str, b: bytes):
-        sec, nsec, _, x, _, _ = parse_vector3_stamped(b)
+        sec, nsec, x, _, _ = _vector3(b)
         lo, hi = self._lim["grade_frac"]
         if not lo <= x <= hi:
             raise Decline("value")
         return sec * _NS + nsec, {"grade_frac": x}
 
     def _speed(self, topic: str, b: bytes):
-        f = parse_twist_stamped(b)
-        x = f[3]
+        sec, nsec, _, p = _header(b)
+        p = _at8(p)
+        _end(b, p + 48)  # the whole Twist is there (any 8 bytes are a float64)
+        x = _F64_1(b, p)[0]
         lo, hi = self._lim["speed_mps"]
         if not lo <= x <= hi:
             raise Decline("value")
-        return f[0] * _NS + f[1], {"speed_mps": x}
+        return sec * _NS + nsec, {"speed_mps": x}
