@@ -7,7 +7,8 @@ answers ``clock`` with ``reference/speed``, the estimator answers ``plant/joint_
 with ``estimator/state``, the controller answers the pair (state, reference) of one stamp
 with ``control/command``, the plant answers the command with ``plant/energy`` and the next
 step; the monitor takes every loop topic raw (no decoding, no bag) and publishes
-``energy/ack`` every 10 steps. Messages have the real types, QoS and sizes (pre-built, only
+``energy/ack`` every 10 steps, and the plant holds a step more than 50 steps ahead of
+the last ack (the flow control of ``run_cycle.sh``). Messages have the real types, QoS and sizes (pre-built, only
 the stamp changes). So the time per step is what the contract's 10 publications and 16
 deliveries per step cost on rclpy + Fast DDS here, without any model, filter, validation or
 recording: a lower bound for any implementation of the contract in Python.
@@ -30,6 +31,7 @@ from pathlib import Path
 
 PY = sys.executable
 ROLES = ("monitor", "profile", "estimator", "controller", "plant")  # plant last: it starts
+ACK_WINDOW_STEPS = 50  # as composed plan sets the plant's ack_window_steps
 WARMUP_STEPS = 200  # steps before timing starts (discovery, first-message allocations)
 
 
@@ -83,8 +85,10 @@ def make_node(role: str, steps: int):
                 self.energy = (self.pub(JointState, c.PLANT_ENERGY),
                                _labelled([f"E{i}_J" for i in range(12)]))
                 self.sub(Vector3Stamped, c.COMMAND, self._on_command)
-                self.sub(Header, c.ENERGY_ACK, lambda m: None)
+                self.sub(Header, c.ENERGY_ACK, self._on_ack)
                 self.k = -1
+                self.acked = 0  # energies the monitor has taken
+                self.held = None  # step held back by the ack window
                 # every subscriber of the step's topics is there (estimator, profile, monitor)
                 checks = [("clock", matched_subs(self.clock, 2)),
                           ("joint_states", matched_subs(self.samples[0][0], 2)),
@@ -146,7 +150,16 @@ def make_node(role: str, steps: int):
                 self.t_end = time.perf_counter()
                 self.finish()
                 return
+            if self.k + 1 - self.acked > ACK_WINDOW_STEPS:
+                self.held = self.k + 1
+                return
             self._publish_step(self.k + 1)
+
+        def _on_ack(self, msg):
+            self.acked = max(self.acked, msg.stamp.sec * 1_000_000_000 + msg.stamp.nanosec)
+            if self.held is not None and self.held - self.acked <= ACK_WINDOW_STEPS:
+                k, self.held = self.held, None
+                self._publish_step(k)
 
         # profile / estimator / controller ---------------------------------------------
         def _on_clock(self, msg):
@@ -181,8 +194,10 @@ def make_node(role: str, steps: int):
         # monitor --------------------------------------------------------------------
         def _on_energy(self, raw):
             self.n_energy += 1
-            if self.n_energy % 10 == 0:
-                self.ack.publish(Header())
+            if self.n_energy % 10 == 0:  # the stamp carries the count (ns field)
+                ack = Header()
+                ack.stamp.sec, ack.stamp.nanosec = divmod(self.n_energy, 1_000_000_000)
+                self.ack.publish(ack)
             if self.n_energy >= total:
                 self.finish()
 
