@@ -204,6 +204,8 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
     msgs, meta = load_bag(a.bag) if a.bag else synthetic(a.steps)
     msgs = _topics(msgs)
+    gc.collect()
+    gc.freeze()  # the replayed corpus is not the monitor's: keep it out of the collector
     source = str(a.bag) if a.bag else f"synthetic {a.steps} steps"
     rss = {"loaded": rss_mib()}
     best = {"old": float("inf"), "new": float("inf")}
