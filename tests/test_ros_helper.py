@@ -119,3 +119,27 @@ def test_parameter_error_exits_2_with_the_message():
                          env=_env(148), capture_output=True, text=True, timeout=60)
     assert res.returncode == 2
     assert "time_mode: 'fast' is not accepted; accepted: sim, realtime" in res.stderr
+
+
+def test_light_subscription_reads_bytes_and_falls_back_to_rclpy():
+    """``IbevNode.sub(..., light=True)``: the callback gets a light message read from the
+    bytes (values equal to rclpy's), and rclpy's own message for bytes the reader declines."""
+    from rclpy.serialization import serialize_message
+    from sensor_msgs.msg import JointState
+
+    from ibev_msgs_py import cdr
+    from ibev_msgs_py.ros import _light_reader
+
+    got = []
+    on_raw = _light_reader(JointState, "sensor_msgs/msg/JointState", got.append)
+    msg = JointState(name=["motor", "wheel"], position=[1.5, math.nan], velocity=[2.0, 3.0])
+    msg.header.stamp.sec, msg.header.stamp.nanosec = 12, 345
+    raw = serialize_message(msg)
+    on_raw(raw)
+    on_raw(raw + bytes(16))  # more tail than Fast-CDR leaves: declined, rclpy reads it
+    light, fallback = got
+    assert isinstance(light, cdr.JointState) and isinstance(fallback, JointState)
+    for m in (light, fallback):
+        assert (m.header.stamp.sec, m.header.stamp.nanosec) == (12, 345)
+        assert list(m.name) == ["motor", "wheel"] and list(m.velocity) == [2.0, 3.0]
+        assert m.position[0] == 1.5 and math.isnan(m.position[1]) and len(m.effort) == 0

@@ -179,8 +179,9 @@ class ControllerNode(IbevNode):
         self._ref_wait_s: Optional[float] = None
         self.state_timed_out = False
         self.state_timeouts = 0
-        self.sub_state = self.sub(JointState, p.state_topic, self._on_state)
-        self.sub_ref = self.sub(TwistStamped, contract.SPEED_REFERENCE, self._on_reference)
+        self.sub_state = self.sub(JointState, p.state_topic, self._on_state, light=True)
+        self.sub_ref = self.sub(TwistStamped, contract.SPEED_REFERENCE, self._on_reference,
+                                light=True)
         self.sub(Header, contract.PROFILE_END, self._on_end)
         self.pub_cmd = None
         self.armed = False

@@ -32,7 +32,7 @@ from ibev_energy import bag as bagio
 from ibev_energy import cdr_fast
 from ibev_energy.monitor_core import MonitorConfig, Rejected, RunMonitor, decode
 from ibev_energy.monitor_synth import SynthSpec, synthetic_run
-from ibev_msgs_py import contract, convert
+from ibev_msgs_py import cdr, contract, convert
 
 NAMES = ["motor", "wheel", "final_drive", "E4_J", "J4", "soc_frac", "", "ω_m_radps", "電流_a",
          "x" * 300, "J"]
@@ -163,7 +163,7 @@ def same(a, b) -> bool:
 
 
 def rosbags_fields(o, msgtype):
-    """The rosbags object's fields in the layout of :func:`cdr_fast.parse`."""
+    """The rosbags object's fields in the layout of :func:`cdr.parse`."""
     if msgtype == "rosgraph_msgs/msg/Clock":
         return (o.clock.sec, o.clock.nanosec)
     head = (o.stamp.sec, o.stamp.nanosec, o.frame_id) if msgtype == "std_msgs/msg/Header" \
@@ -205,7 +205,7 @@ def test_parse_equals_rosbags_field_for_field(topic):
     for _ in range(300):
         raw = serialize_message(rand_message(rng, topic))
         ref = rosbags_fields(bagio.deserialize(raw, msgtype), msgtype)
-        got = cdr_fast.parse(raw, msgtype)
+        got = cdr.parse(raw, msgtype)
         assert same(got, ref), (topic, got, ref)
 
 
@@ -218,7 +218,7 @@ def test_parse_reads_the_fast_cdr_padding_after_empty_sequences():
                                    "sensor_msgs/msg/JointState"))
     assert len(raw) == len(plain) + 8
     for data in (raw, plain):
-        f = cdr_fast.parse(data, "sensor_msgs/msg/JointState")
+        f = cdr.parse(data, "sensor_msgs/msg/JointState")
         assert f[3:] == (("a", "bb"), (1.0, 2.0), (), ())
 
 
@@ -253,8 +253,8 @@ def test_odd_bytes_are_declined_and_the_reference_still_reads_big_endian(msg, ms
         dec = cdr_fast.FastDecoder()
         assert dec.decode(topic, data) is None, what
         assert dec.declined == {topic: 1}, what
-        with pytest.raises(cdr_fast.Decline):
-            cdr_fast.parse(data, msgtype)
+        with pytest.raises(cdr.Decline):
+            cdr.parse(data, msgtype)
     # the reference path reads the big-endian message to the same values
     assert same(reference(topic, big, msgtype), reference(topic, good, msgtype))
 
@@ -337,7 +337,7 @@ def test_the_layout_cache_follows_changed_counts(topic):
            ([], [], []), ([1.0, 2.0], [3.0, 4.0], [5.0, 6.0]), ([1.0, 2.0], [3.0], []),
            ([7.0, 8.0], [9.0, 1.0], [2.0, 3.0]), ([7.0, 8.0], [9.0, 1.0], [2.0, 3.0])]
     reads = []
-    spy = cdr_fast._names
+    spy = cdr_fast._names  # the name FastDecoder calls (imported from ibev_msgs_py.cdr)
     try:  # count the names parses: the cache must hit
         cdr_fast._names = lambda b, p: reads.append(p) or spy(b, p)
         for pos, vel, eff in seq:

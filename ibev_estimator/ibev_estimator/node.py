@@ -153,11 +153,13 @@ class EstimatorNode(IbevNode):
                               exact=p.time_mode == "sim")
         self.pub_est = self.pub(JointState, contract.ESTIMATE)
         self._est_msg = None  # the estimate message, refilled every step
-        self.sub_cmd = self.sub(Vector3Stamped, contract.COMMAND, self._on_command)
+        self.sub_cmd = self.sub(Vector3Stamped, contract.COMMAND, self._on_command,
+                                light=True)
         self.sub(Header, contract.PROFILE_END, self._on_end)
         self.sub_state = None
         if p.x0_source == "plant_state":
-            self.sub_state = self.sub(JointState, contract.PLANT_STATE, self._on_state)
+            self.sub_state = self.sub(JointState, contract.PLANT_STATE, self._on_state,
+                                      light=True)
         else:
             x0 = self.x_op.copy() if p.x0_source == "x_op" else np.zeros(len(self.labels))
             self.core = self.core_factory(x0)
@@ -168,7 +170,7 @@ class EstimatorNode(IbevNode):
 
     def _arm(self) -> None:
         # the plant waits for this subscription: the estimate's subscribers are matched now
-        self.sub(JointState, contract.JOINT_STATES, self._on_sample)
+        self.sub(JointState, contract.JOINT_STATES, self._on_sample, light=True)
 
     def _sim(self) -> bool:
         return self.params.time_mode == "sim"

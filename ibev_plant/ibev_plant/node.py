@@ -324,9 +324,10 @@ class PlantNode(IbevNode):
             (contract.PLANT_STATE, JointState), (contract.PLANT_ENERGY, JointState),
             (contract.CLOCK, Clock))}
         self._energy_due: Optional[Any] = None  # plant/energy deferred behind the next step
-        self.sub_cmd = self.sub(Vector3Stamped, contract.COMMAND, self._on_command)
+        self.sub_cmd = self.sub(Vector3Stamped, contract.COMMAND, self._on_command, light=True)
         self.sub_end = self.sub(Header, contract.PROFILE_END, self._on_end)
-        self.sub_grade = (self.sub(Vector3Stamped, contract.GRADE_REFERENCE, self._on_grade)
+        self.sub_grade = (self.sub(Vector3Stamped, contract.GRADE_REFERENCE, self._on_grade,
+                                   light=True)
                           if p.use_grade else None)
         self.sub_ack = (self.sub(Header, contract.ENERGY_ACK, self._on_ack)
                         if self.ack_window else None)

@@ -145,9 +145,9 @@ class ProfileNode(IbevNode):
     def _arm(self) -> None:
         # subscribe to the trigger only now: the plant waits for this subscription
         if self.params.time_mode == "sim":
-            self.sub(Clock, contract.CLOCK, self._on_clock)
+            self.sub(Clock, contract.CLOCK, self._on_clock, light=True)
         else:
-            self.sub(JointState, contract.JOINT_STATES, self._on_sample)
+            self.sub(JointState, contract.JOINT_STATES, self._on_sample, light=True)
 
     def _publish(self, k: int, stamp_ns: int) -> None:
         # one message per topic, refilled (publish serialises before it returns)

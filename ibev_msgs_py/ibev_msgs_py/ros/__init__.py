@@ -40,6 +40,7 @@ from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescr
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.serialization import deserialize_message
 from rclpy.task import Future
 
 try:
@@ -47,7 +48,7 @@ try:
 except ImportError:  # pragma: no cover - every rclpy of Jazzy has it
     _RCLError = RuntimeError
 
-from ibev_msgs_py import contract
+from ibev_msgs_py import cdr, contract
 from ibev_msgs_py.validate import InputGuard
 
 #: Prefix of the one stdout line per node with its input rejections (``inputs_report``).
@@ -334,8 +335,23 @@ class IbevNode(Node):
         """Publisher on contract topic ``name`` with the contract QoS."""
         return self.create_publisher(msg_type, name, topic_qos(name))
 
-    def sub(self, msg_type, name: str, callback: Callable[[Any], None], raw: bool = False):
-        """Subscription on contract topic ``name``; an exception in ``callback`` fails the node."""
+    def sub(self, msg_type, name: str, callback: Callable[[Any], None], raw: bool = False,
+            light: bool = False):
+        """Subscription on contract topic ``name``; an exception in ``callback`` fails the node.
+
+        ``raw=True``: ``callback`` gets the serialized bytes. ``light=True`` (for callbacks
+        that only read the message, as the loop nodes' inputs): for the types
+        :mod:`ibev_msgs_py.cdr` reads (clock, joint states, stamped vectors and twists) the
+        subscription is raw and ``callback`` gets a light message read from the bytes (same
+        attributes, values bit-exact, ~5x cheaper than rclpy's conversion); bytes it
+        declines are deserialized by rclpy as before. A light message is not a rosidl
+        message: it cannot be published or copied as one.
+        """
+        if light and not raw:
+            msgtype = _type_name(msg_type)
+            if msgtype in cdr.LIGHT:
+                callback = _light_reader(msg_type, msgtype, callback)
+                raw = True
         return self.create_subscription(msg_type, name, self.guard(callback), topic_qos(name),
                                         raw=raw)
 
@@ -452,6 +468,26 @@ def read_linear_model(node: IbevNode, name: str = "linear_model_path") -> Dict[s
                 except (TypeError, ValueError):
                     raise ValueError(f"{key}: {lin[key]!r} is not a number") from None
     return lin
+
+
+def _type_name(msg_type) -> str:
+    """``"sensor_msgs/msg/JointState"`` of a rosidl message class."""
+    return f"{msg_type.__module__.split('.')[0]}/msg/{msg_type.__name__}"
+
+
+def _light_reader(msg_type, msgtype: str, callback: Callable[[Any], None]):
+    """Raw-bytes callback: a light message (:func:`ibev_msgs_py.cdr.read`) to ``callback``,
+    or rclpy's own message where the fast reader declines the bytes."""
+    read, decline = cdr.read, cdr.Decline
+
+    def on_raw(data) -> None:
+        try:
+            msg = read(data, msgtype)
+        except decline:
+            msg = deserialize_message(data, msg_type)
+        callback(msg)
+
+    return on_raw
 
 
 def matched_subs(publisher, at_least: int) -> Callable[[], bool]:

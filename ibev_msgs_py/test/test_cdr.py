@@ -1,0 +1,104 @@
+"""ibev_msgs_py.cdr: light messages read from CDR equal rclpy's, field for field."""
+
+import math
+
+import numpy as np
+import pytest
+from geometry_msgs.msg import TwistStamped, Vector3Stamped
+from rclpy.serialization import deserialize_message, serialize_message
+from rosgraph_msgs.msg import Clock
+from sensor_msgs.msg import JointState
+
+from ibev_msgs_py import cdr
+
+SPECIAL = [math.nan, math.inf, -math.inf, 0.0, -0.0, 5e-324, 1.7976931348623157e308]
+
+
+def _values(rng, n):
+    v = rng.normal(scale=10.0 ** rng.integers(-3, 6), size=n).tolist()
+    for i in range(n):
+        if rng.random() < 0.2:
+            v[i] = SPECIAL[int(rng.integers(len(SPECIAL)))]
+    return v
+
+
+def _random_msgs(rng):
+    t = (int(rng.integers(0, 2**31)), int(rng.integers(0, 10**9)))
+    frame = ["", "map", "bäse_link", "x" * int(rng.integers(0, 40))][int(rng.integers(4))]
+    n = int(rng.integers(0, 7))
+    js = JointState(name=[f"j{i}_ünit" if i % 2 else f"joint{i}" for i in range(n)])
+    for field in ("position", "velocity", "effort"):
+        if rng.random() < 0.7:  # otherwise empty (the padding case of Fast-CDR)
+            setattr(js, field, _values(rng, n if rng.random() < 0.9 else int(rng.integers(0, 9))))
+    v = Vector3Stamped()
+    v.vector.x, v.vector.y, v.vector.z = _values(rng, 3)
+    tw = TwistStamped()
+    (tw.twist.linear.x, tw.twist.linear.y, tw.twist.linear.z,
+     tw.twist.angular.x, tw.twist.angular.y, tw.twist.angular.z) = _values(rng, 6)
+    clk = Clock()
+    out = [clk, js, v, tw]
+    for m in out:
+        stamp = m.clock if isinstance(m, Clock) else m.header.stamp
+        stamp.sec, stamp.nanosec = t
+        if not isinstance(m, Clock):
+            m.header.frame_id = frame
+    return out
+
+
+def _same(a, b):
+    """Equal floats bit for bit (NaN is NaN), tuples/lists/arrays element-wise."""
+    if isinstance(a, float) or isinstance(b, float):
+        return np.float64(a).tobytes() == np.float64(b).tobytes()
+    if isinstance(a, (str, int)):
+        return a == b
+    a, b = list(a), list(b)
+    return len(a) == len(b) and all(_same(x, y) for x, y in zip(a, b))
+
+
+FIELDS = {
+    Clock: ["clock.sec", "clock.nanosec"],
+    JointState: ["header.stamp.sec", "header.stamp.nanosec", "header.frame_id", "name",
+                 "position", "velocity", "effort"],
+    Vector3Stamped: ["header.stamp.sec", "header.stamp.nanosec", "header.frame_id",
+                     "vector.x", "vector.y", "vector.z"],
+    TwistStamped: ["header.stamp.sec", "header.stamp.nanosec", "header.frame_id"]
+    + [f"twist.{p}.{c}" for p in ("linear", "angular") for c in "xyz"],
+}
+
+
+def _get(m, path):
+    for part in path.split("."):
+        m = getattr(m, part)
+    return m
+
+
+def _type_name(cls):
+    return f"{cls.__module__.split('.')[0]}/msg/{cls.__name__}"
+
+
+def test_light_messages_equal_rclpy_field_for_field():
+    rng = np.random.default_rng(2026)
+    checked = 0
+    for _ in range(300):
+        for m in _random_msgs(rng):
+            raw = serialize_message(m)
+            ref = deserialize_message(raw, type(m))
+            light = cdr.read(raw, _type_name(type(m)))
+            for f in FIELDS[type(m)]:
+                assert _same(_get(light, f), _get(ref, f)), (type(m).__name__, f)
+            checked += 1
+    assert checked == 1200
+
+
+@pytest.mark.parametrize("cls", [Clock, JointState, Vector3Stamped, TwistStamped])
+def test_odd_bytes_are_declined(cls):
+    m = cls()
+    if cls is JointState:
+        m.name, m.position = ["motor"], [1.0]
+    raw = serialize_message(m)
+    name = _type_name(cls)
+    cdr.read(raw, name)  # the bytes as sent are read
+    for bad, why in ((raw[:-9], "truncated"), (b"\x00\x00" + raw[2:], "big-endian"),
+                     (raw + bytes(16), "16 trailing bytes")):
+        with pytest.raises(cdr.Decline):
+            cdr.read(bad, name)
