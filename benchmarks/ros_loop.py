@@ -16,6 +16,9 @@ In one run:
 4. the ratios run time / bare bound (targets: each within 1.5), run time / contract floor,
    and contract floor / bare bound (what no implementation of this contract can beat).
 
+Ring and floor are measured three times (before, between and after the two long runs;
+this machine's speed drifts) and the median of the three is the bound.
+
 The last line printed is one JSON object with ring_processes_s, ring_composed_s,
 wltc_processes_s, wltc_composed_s, ratio_processes, ratio_composed, floor_processes_s,
 floor_composed_s, ratio_floor_processes, ratio_floor_composed (and the details).
@@ -186,7 +189,8 @@ def main(argv=None) -> int:
                     help="timed steps of the contract floor")
     ap.add_argument("--cycle", default="wltc3b")
     ap.add_argument("--rate-hz", type=float, default=100.0)
-    ap.add_argument("--skip-runs", action="store_true", help="only the ring bounds")
+    ap.add_argument("--skip-runs", action="store_true",
+                    help="only the bounds (three rounds back to back)")
     ap.add_argument("--ring-child", type=int, default=None, help=argparse.SUPPRESS)
     ap.add_argument("--rtt-out", default=None, help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
@@ -202,44 +206,60 @@ def main(argv=None) -> int:
     n_flat = Reference(load_cycle("flat"), dt_ns * 1e-9).n_steps
     domain = int(os.environ.get("ROS_DOMAIN_ID", "168"))
 
-    rtt_c = ring_in_process(a.trips, domain)
-    rtt_p = ring_processes(a.trips, domain)
-    med_c, med_p = statistics.median(rtt_c), statistics.median(rtt_p)
-    result = {
-        "steps": n_steps, "cycle": a.cycle, "rate_hz": a.rate_hz, "trips_measured": a.trips,
-        "ring_rtt_composed_ms": med_c * 1e3, "ring_rtt_processes_ms": med_p * 1e3,
-        "ring_composed_s": med_c * n_steps, "ring_processes_s": med_p * n_steps,
-    }
-    print(f"bare ring, median round trip: composed {med_c * 1e3:.3f} ms, "
-          f"processes {med_p * 1e3:.3f} ms -> bounds for {n_steps} steps: "
-          f"{result['ring_composed_s']:.1f} s, {result['ring_processes_s']:.1f} s", flush=True)
-    for mode, f in (("composed", ros_floor.floor_composed),
-                    ("processes", ros_floor.floor_processes)):
-        per_step = f(a.floor_steps, domain)
-        result[f"floor_step_{mode}_ms"] = per_step * 1e3
-        result[f"floor_{mode}_s"] = per_step * n_steps
-        result[f"floor_over_ring_{mode}"] = result[f"floor_{mode}_s"] / result[f"ring_{mode}_s"]
-        print(f"contract floor, {mode}: {per_step * 1e3:.3f} ms per step -> "
-              f"{result[f'floor_{mode}_s']:.1f} s for {n_steps} steps = "
-              f"{result[f'floor_over_ring_{mode}']:.2f} x the bare bound", flush=True)
-    if not a.skip_runs:
-        with tempfile.TemporaryDirectory(prefix="ibev-bench-") as tmp:
-            for mode in ("composed", "processes"):
-                # the short flat run first: the peak RSS of a 1500-step and of the long run
-                # side by side shows whether memory grows with the length of a run
-                _, rss_flat = run_cycle(mode, "flat", a.rate_hz, Path(tmp) / f"{mode}-flat")
-                wall, rss = run_cycle(mode, a.cycle, a.rate_hz, Path(tmp) / mode)
-                result[f"wltc_{mode}_s"] = wall
-                ratio = wall / result[f"ring_{mode}_s"]
-                result[f"ratio_{mode}"] = ratio
-                result[f"ratio_floor_{mode}"] = wall / result[f"floor_{mode}_s"]
-                result[f"peak_rss_{mode}_flat_mb"] = rss_flat
-                result[f"peak_rss_{mode}_{a.cycle}_mb"] = rss
-                print(f"{a.cycle} via run_cycle.sh --mode {mode}: {wall:.1f} s "
-                      f"= {ratio:.2f} x its bare bound, "
-                      f"{result[f'ratio_floor_{mode}']:.2f} x the contract floor; "
-                      f"peak RSS of its largest process "
-                      f"{rss:.0f} MiB (flat, {n_flat} steps: {rss_flat:.0f} MiB)", flush=True)
+    result = {"steps": n_steps, "cycle": a.cycle, "rate_hz": a.rate_hz,
+              "trips_measured": a.trips, "floor_steps_measured": a.floor_steps}
+    # This machine's speed drifts by up to 2x within minutes (measured: the same 3-process
+    # ring 0.29 .. 0.75 ms): the bounds are measured three times, before, between and after
+    # the two long runs, and the median of the three is the bound each run is divided by.
+    rounds = []
+
+    def measure_bounds(label: str) -> None:
+        r = {"ring_composed": statistics.median(ring_in_process(a.trips, domain)),
+             "ring_processes": statistics.median(ring_processes(a.trips, domain)),
+             "floor_composed": ros_floor.floor_composed(a.floor_steps, domain),
+             "floor_processes": ros_floor.floor_processes(a.floor_steps, domain)}
+        rounds.append(r)
+        print(f"bounds ({label}), ms per step: bare ring composed {r['ring_composed'] * 1e3:.3f}, "
+              f"processes {r['ring_processes'] * 1e3:.3f}; contract floor composed "
+              f"{r['floor_composed'] * 1e3:.3f}, processes {r['floor_processes'] * 1e3:.3f}",
+              flush=True)
+
+    def bound_s(kind: str, mode: str) -> float:
+        return statistics.median(r[f"{kind}_{mode}"] for r in rounds) * n_steps
+
+    runs = {}
+    with tempfile.TemporaryDirectory(prefix="ibev-bench-") as tmp:
+        measure_bounds("before")
+        for mode in ("composed", "processes"):
+            if a.skip_runs:
+                measure_bounds("again")
+                continue
+            # the short flat run first: the peak RSS of a 1500-step and of the long run
+            # side by side shows whether memory grows with the length of a run
+            _, rss_flat = run_cycle(mode, "flat", a.rate_hz, Path(tmp) / f"{mode}-flat")
+            runs[mode] = run_cycle(mode, a.cycle, a.rate_hz, Path(tmp) / mode) + (rss_flat,)
+            print(f"{a.cycle} via run_cycle.sh --mode {mode}: {runs[mode][0]:.1f} s", flush=True)
+            measure_bounds("between" if mode == "composed" else "after")
+    for key in rounds[0]:
+        result[f"{key}_step_ms_rounds"] = [r[key] * 1e3 for r in rounds]
+    for mode in ("composed", "processes"):
+        ring, floor = bound_s("ring", mode), bound_s("floor", mode)
+        result[f"ring_{mode}_s"], result[f"floor_{mode}_s"] = ring, floor
+        result[f"ring_rtt_{mode}_ms"] = ring / n_steps * 1e3
+        result[f"floor_over_ring_{mode}"] = floor / ring
+        print(f"{mode}: bare ring bound {ring:.1f} s, contract floor {floor:.1f} s for {n_steps} "
+              f"steps (floor = {floor / ring:.2f} x the bare bound)", flush=True)
+        if mode in runs:
+            wall, rss, rss_flat = runs[mode]
+            result[f"wltc_{mode}_s"] = wall
+            result[f"ratio_{mode}"] = wall / ring
+            result[f"ratio_floor_{mode}"] = wall / floor
+            result[f"peak_rss_{mode}_flat_mb"] = rss_flat
+            result[f"peak_rss_{mode}_{a.cycle}_mb"] = rss
+            print(f"  {a.cycle} via run_cycle.sh --mode {mode}: {wall:.1f} s = "
+                  f"{wall / ring:.2f} x its bare bound (target 1.5), {wall / floor:.2f} x the "
+                  f"contract floor; peak RSS of its largest process {rss:.0f} MiB (flat, "
+                  f"{n_flat} steps: {rss_flat:.0f} MiB)", flush=True)
     result["peak_rss_benchmark_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
     print(f"peak RSS of this script: {result['peak_rss_benchmark_mb']:.0f} MiB", flush=True)
     print(json.dumps(result))
