@@ -238,23 +238,31 @@ def floor_processes(steps: int, domain_id: int) -> float:
     env = dict(os.environ, ROS_DOMAIN_ID=str(domain_id), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "floor.json"
-        procs = [subprocess.Popen([PY, __file__, "--child", r, "--steps", str(steps),
-                                   "--out", str(out)], env=env) for r in ROLES]
-        try:
-            if procs[-1].wait(timeout=900) != 0:
-                raise RuntimeError("contract floor (processes): the plant stand-in failed")
-            for p in procs[:-1]:
-                p.wait(timeout=60)
-        finally:
-            for p in procs:
-                if p.poll() is None:
-                    p.terminate()
-            for p in procs:
-                try:
-                    p.wait(timeout=10)
-                except subprocess.TimeoutExpired:
-                    p.kill()
+        rc = run_children([[PY, __file__, "--child", r, "--steps", str(steps), "--out", str(out)]
+                           for r in ROLES], env)
+        if rc != 0:
+            raise RuntimeError(f"contract floor (processes): the plant stand-in exited {rc}")
         return json.loads(out.read_text())["per_step_s"]
+
+
+def run_children(cmds, env, timeout_s: float = 900.0) -> int:
+    """Start ``cmds`` in order, wait for the last (the one that times), then give the others
+    60 s to finish; whatever still runs is terminated (killed after 10 s). Its exit code."""
+    procs = [subprocess.Popen(cmd, env=env) for cmd in cmds]
+    try:
+        rc = procs[-1].wait(timeout=timeout_s)
+        for p in procs[:-1]:
+            p.wait(timeout=60)
+        return rc
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.terminate()
+        for p in procs:
+            try:
+                p.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                p.kill()
 
 
 def _child(role: str, steps: int, out: str) -> int:

@@ -125,19 +125,8 @@ def ring_processes(trips: int, domain_id: int, executor: str = "events") -> list
                ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "rtts.json"
-        procs = [subprocess.Popen([PY, __file__, "--ring-child", str(i), "--trips", str(trips),
-                                   "--rtt-out", str(out)], env=env) for i in (1, 2, 0)]
-        try:
-            procs[2].wait(timeout=900)
-        finally:
-            for p in procs:
-                if p.poll() is None:
-                    p.terminate()
-            for p in procs:
-                try:
-                    p.wait(timeout=10)
-                except subprocess.TimeoutExpired:
-                    p.kill()
+        ros_floor.run_children([[PY, __file__, "--ring-child", str(i), "--trips", str(trips),
+                                 "--rtt-out", str(out)] for i in (1, 2, 0)], env)
         return json.loads(out.read_text())
 
 

@@ -39,13 +39,9 @@ FINAL_DRIVE_JOINT = "final_drive"
 # --------------------------------------------------------------------------- stamps
 def ns_to_time(stamp_ns: int) -> Time:
     """Integer nanoseconds -> ``builtin_interfaces/Time`` (exact; accepts 0 .. 2**63-1)."""
-    stamp_ns = int(stamp_ns)
-    if stamp_ns < 0:
-        raise ValueError(f"stamp_ns must be >= 0, got {stamp_ns}")
-    sec, nsec = divmod(stamp_ns, NS_PER_S)
-    if sec > 2**31 - 1:
-        raise ValueError(f"stamp_ns={stamp_ns} overflows builtin_interfaces/Time.sec (int32)")
-    return Time(sec=sec, nanosec=nsec)
+    t = Time()
+    set_time(t, stamp_ns)
+    return t
 
 
 def time_to_ns(stamp: Time) -> int:
@@ -59,7 +55,8 @@ def header(stamp_ns: int, frame_id: str = "") -> Header:
 
 
 def set_time(stamp: Time, stamp_ns: int) -> None:
-    """Write ``stamp_ns`` into an existing ``Time`` (the checks of :func:`ns_to_time`)."""
+    """Write ``stamp_ns`` into an existing ``Time``; negative stamps and stamps past
+    int32 seconds fail (``ValueError``)."""
     stamp_ns = int(stamp_ns)
     if stamp_ns < 0:
         raise ValueError(f"stamp_ns must be >= 0, got {stamp_ns}")
