@@ -76,9 +76,6 @@ from ibev_msgs_py.validate import (KNOWN_JOINTS, LIMITS, REJECT_REASONS,  # noqa
                                    BurstThrottle, Rejected)
 from ibev_msgs_py.validate import decode as _decode
 
-#: The names this module re-exports from :mod:`ibev_msgs_py.validate`.
-REEXPORTED = (KNOWN_JOINTS, LIMITS, REJECT_REASONS, BurstThrottle)
-
 #: Joules per watt-hour (the runner's constant).
 J_PER_WH = indices.J_PER_WH
 #: m/s -> km/h.
