@@ -29,6 +29,7 @@ from pathlib import Path
 from typing import Any, Dict, Optional, Sequence, Tuple
 
 from ibev_energy import bag as bagio
+from ibev_energy.cdr_fast import FastDecoder
 from ibev_energy.monitor_core import MonitorConfig, RunMonitor
 from ibev_msgs_py import contract, convert, jsonio
 
@@ -117,6 +118,8 @@ def analyse_bag(path, rate_hz: Optional[float] = None, origin: Optional[str] = N
     cfg = dataclasses.replace(monitor_config_from_meta(meta, rate_hz, origin),
                               trace_points=int(max_points))
     mon = RunMonitor(cfg)
+    # the live monitor's one-pass decoder; what it declines goes the reference way
+    fast = FastDecoder()
     ns = meta.get("namespace")
     status: Dict[str, Any] = {}
     names: Dict[str, Optional[str]] = {}
@@ -126,7 +129,11 @@ def analyse_bag(path, rate_hz: Optional[float] = None, origin: Optional[str] = N
         name = names[topic]
         if name is None or name in (bagio.RUN_META_TOPIC, contract.ENERGY_INDICES):
             continue
-        mon.feed(name, bagio.deserialize(raw, msgtype), log_time_ns=t_ns)
+        got = fast.decode(name, raw) if name in mon.accepted and fast.handles(name) else None
+        if got is not None:
+            mon.feed_decoded(name, got[0], got[1], log_time_ns=t_ns)
+        else:
+            mon.feed(name, bagio.deserialize(raw, msgtype), log_time_ns=t_ns)
     rep = mon.report()
     if inferred is not None:
         rep["rate_inferred"] = True
