@@ -247,12 +247,17 @@ def floor_processes(steps: int, domain_id: int) -> float:
 
 def run_children(cmds, env, timeout_s: float = 900.0) -> int:
     """Start ``cmds`` in order, wait for the last (the one that times), then give the others
-    60 s to finish; whatever still runs is terminated (killed after 10 s). Its exit code."""
+    60 s to finish; whatever still runs is terminated (killed after 10 s), with a warning:
+    the timing is complete by then. The last one's exit code."""
     procs = [subprocess.Popen(cmd, env=env) for cmd in cmds]
     try:
         rc = procs[-1].wait(timeout=timeout_s)
-        for p in procs[:-1]:
-            p.wait(timeout=60)
+        for p, cmd in zip(procs[:-1], cmds):
+            try:
+                p.wait(timeout=60)
+            except subprocess.TimeoutExpired:
+                print(f"warning: {' '.join(cmd[1:4])} still running 60 s after the timed "
+                      "process ended; terminated", file=sys.stderr, flush=True)
         return rc
     finally:
         for p in procs:
