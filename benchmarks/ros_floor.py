@@ -278,7 +278,7 @@ def _child(role: str, steps: int, out: str) -> int:
         holder["n"] = make_node(role, steps)()
         return holder["n"]
 
-    rc = run_nodes([factory], args=[sys.argv[0]])
+    rc = run_nodes([factory], args=[sys.argv[0]], process=True)
     if os.environ.get("IBEV_FLOOR_CPU"):  # diagnostics: CPU of this stand-in, all threads
         import resource
         ru = resource.getrusage(resource.RUSAGE_SELF)

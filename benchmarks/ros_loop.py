@@ -138,7 +138,7 @@ def _ring_child(index: int, trips: int, rtt_out: str) -> int:
         holder["n"] = _ring_node(index, trips)()
         return holder["n"]
 
-    rc = run_nodes([factory], args=[sys.argv[0]])
+    rc = run_nodes([factory], args=[sys.argv[0]], process=True)
     if index == 0:
         Path(rtt_out).write_text(json.dumps(holder["n"].rtts))
     return rc

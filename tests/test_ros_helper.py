@@ -143,3 +143,25 @@ def test_light_subscription_reads_bytes_and_falls_back_to_rclpy():
         assert (m.header.stamp.sec, m.header.stamp.nanosec) == (12, 345)
         assert list(m.name) == ["motor", "wheel"] and list(m.velocity) == [2.0, 3.0]
         assert m.position[0] == 1.5 and math.isnan(m.position[1]) and len(m.effort) == 0
+
+
+@pytest.mark.parametrize("hang", [True, False])
+def test_exit_timer_ends_a_process_stuck_holding_the_gil(hang):
+    """The bounded teardown's timer: ``_exit(status)`` from a native thread while the main
+    thread is blocked in C holding the GIL (as in the Fast DDS participant deadlock), and
+    nothing once disarmed."""
+    script = (
+        "import ctypes, sys, time\n"
+        "from ibev_msgs_py.ros import _exit_timer\n"
+        "disarm = _exit_timer(7, 0.3)\n"
+        "assert disarm is not None\n"
+        f"if {hang}:\n"
+        "    ctypes.PyDLL(None).pause()  # blocks, GIL held\n"
+        "disarm()\n"
+        "time.sleep(0.6)\n"
+        "sys.exit(0)\n")
+    t0 = time.monotonic()
+    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                          timeout=30)
+    assert proc.returncode == (7 if hang else 0), proc.stderr
+    assert time.monotonic() - t0 < 20

@@ -636,10 +636,11 @@ def main(args: Optional[List[str]] = None) -> None:
         made.append(PlantNode())
         return made[-1]
 
-    rc = run_nodes([factory], args=args if args is not None else sys.argv)
-    if rc == 0 and made and made[0].watchdog_fault is not None:
-        rc = WATCHDOG_EXIT_STATUS
-    sys.exit(rc)
+    def status(rc: int) -> int:
+        return WATCHDOG_EXIT_STATUS if rc == 0 and made and made[0].watchdog_fault else rc
+
+    sys.exit(run_nodes([factory], args=args if args is not None else sys.argv, process=True,
+                       final_status=status))
 
 if __name__ == "__main__":
     main()

@@ -25,7 +25,9 @@ What every ibev node gets from here
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import dataclasses
+import faulthandler
 import json
 import os
 import sys
@@ -580,8 +582,22 @@ def flush_publishers(node: Node, timeout_s: float = 2.0,
 
 
 def run_nodes(factories: Sequence[Callable[[], IbevNode]], args: Optional[List[str]] = None,
-              executor_kind: Optional[str] = None) -> int:
+              executor_kind: Optional[str] = None, process: bool = False,
+              final_status: Optional[Callable[[int], int]] = None) -> int:
     """Create the nodes, spin them on one executor until done, shut down cleanly.
+
+    Parameters
+    ----------
+    process : bool
+        True in a node process (the console scripts): the teardown is bounded by
+        :data:`TEARDOWN_TIMEOUT_S`, after which the process ends with its status anyway
+        (:func:`_exit_timer`). Fast DDS 2.14 can deadlock destroying a participant while
+        discovery callbacks run (measured here: an energy monitor spinning for minutes in
+        ``DomainParticipant::set_listener`` after its run was complete, four vehicles
+        ending at once in one domain); everything the run produced is written by then.
+    final_status : callable, optional
+        Maps the status to the process's exit status before the teardown (the plant's
+        watchdog status), so that a bounded teardown exits with it too.
 
     Returns
     -------
@@ -630,8 +646,73 @@ def run_nodes(factories: Sequence[Callable[[], IbevNode]], args: Optional[List[s
         except KeyboardInterrupt:
             pass  # SIGINT while flushing: the nodes were done, stop now
     print_input_summaries(nodes)
-    _teardown(nodes, executor)
+    if final_status is not None:
+        rc = final_status(rc)
+    if process:
+        _bounded_teardown(nodes, executor, rc)
+    else:
+        _teardown(nodes, executor)
     return rc
+
+
+#: Seconds a node process's rclpy teardown may take before the process ends without it.
+TEARDOWN_TIMEOUT_S = 15.0
+
+
+class _SigEvent(ctypes.Structure):
+    """glibc's ``struct sigevent`` on 64-bit Linux (64 bytes)."""
+    _fields_ = [("sigev_value", ctypes.c_long), ("sigev_signo", ctypes.c_int),
+                ("sigev_notify", ctypes.c_int), ("function", ctypes.c_void_p),
+                ("attribute", ctypes.c_void_p), ("_pad", ctypes.c_char * 32)]
+
+
+class _ITimerSpec(ctypes.Structure):
+    _fields_ = [("interval_s", ctypes.c_long), ("interval_ns", ctypes.c_long),
+                ("value_s", ctypes.c_long), ("value_ns", ctypes.c_long)]
+
+
+def _exit_timer(status: int, timeout_s: float) -> Optional[Callable[[], None]]:
+    """Arm a one-shot POSIX timer that calls ``_exit(status)`` in a thread of its own.
+
+    Native (``timer_create`` with ``SIGEV_THREAD``): it fires even while the main thread
+    is stuck in C++ holding the GIL, where no Python watchdog could run. Returns the
+    function that disarms it, or None where the timer cannot be armed (then the teardown
+    is simply unbounded, as before).
+    """
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        if ctypes.sizeof(_SigEvent) != 64 or ctypes.sizeof(ctypes.c_void_p) != 8:
+            return None
+        sev = _SigEvent(int(status), 0, 2,  # SIGEV_THREAD
+                        ctypes.cast(libc._exit, ctypes.c_void_p).value, None)
+        timer = ctypes.c_void_p()
+        if libc.timer_create(1, ctypes.byref(sev), ctypes.byref(timer)) != 0:  # MONOTONIC
+            return None
+        whole = int(timeout_s)
+        spec = _ITimerSpec(0, 0, whole, int((timeout_s - whole) * 1e9))
+        if libc.timer_settime(timer, 0, ctypes.byref(spec), None) != 0:
+            libc.timer_delete(timer)
+            return None
+    except (AttributeError, OSError, TypeError):
+        return None
+    return lambda: libc.timer_delete(timer)
+
+
+def _bounded_teardown(nodes: Sequence[Node], executor, status: int) -> None:
+    """:func:`_teardown`, ended with ``_exit(status)`` after :data:`TEARDOWN_TIMEOUT_S`
+    (with the threads' tracebacks on stderr a second before, to say where it hung)."""
+    for stream in (sys.stdout, sys.stderr):
+        with contextlib.suppress(Exception):
+            stream.flush()  # _exit does not flush
+    disarm = _exit_timer(status, TEARDOWN_TIMEOUT_S)
+    if disarm is not None:
+        faulthandler.dump_traceback_later(TEARDOWN_TIMEOUT_S - 1.0, exit=False)
+    try:
+        _teardown(nodes, executor)
+    finally:
+        if disarm is not None:
+            disarm()
+            faulthandler.cancel_dump_traceback_later()
 
 
 def construction_error(exc: BaseException) -> Optional[str]:
@@ -688,7 +769,8 @@ def _teardown(nodes: Sequence[Node], executor) -> None:
 def node_main(factory: Callable[[], IbevNode]) -> Callable[[Optional[List[str]]], None]:
     """The standard ``main(args=None)`` of a one-node process built by ``factory``."""
     def main(args: Optional[List[str]] = None) -> None:
-        sys.exit(run_nodes([factory], args=args if args is not None else sys.argv))
+        sys.exit(run_nodes([factory], args=args if args is not None else sys.argv,
+                           process=True))
     return main
 
 
