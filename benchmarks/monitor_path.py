@@ -129,15 +129,7 @@ def run_new(msgs: List[Msg], meta, path: Path, flush_every: int):
     t0 = time.perf_counter()
     for i, (name, topic, msgtype, raw, log_ns) in enumerate(msgs):
         t_ns = rec.write(topic, raw, log_ns)
-        got = fast.decode(name, raw)
-        if got is not None:
-            stamp_ns = got[0]
-            rej = core.feed_decoded(name, stamp_ns, got[1], log_time_ns=t_ns)
-        else:
-            msg = bagio.deserialize(raw, msgtype)
-            rej = core.feed(name, msg, log_time_ns=t_ns)
-            stamp_ns = convert.time_to_ns(msg.header.stamp) if rej is None and \
-                name == contract.PLANT_ENERGY else 0
+        rej, stamp_ns = core.feed_raw(name, raw, msgtype, fast, log_time_ns=t_ns)
         if rej is None and name == contract.PLANT_ENERGY:
             acks += stamp_ns > 0
         if name in CHECK_END:

@@ -270,22 +270,26 @@ def run_children(cmds, env, timeout_s: float = 900.0) -> int:
                 p.kill()
 
 
-def _child(role: str, steps: int, out: str) -> int:
+def run_one_node(node_cls):
+    """Run one node of ``node_cls`` as this process's node (``run_nodes``); (status, node)."""
     from ibev_msgs_py.ros import run_nodes
     holder = {}
 
     def factory():
-        holder["n"] = make_node(role, steps)()
+        holder["n"] = node_cls()
         return holder["n"]
 
-    rc = run_nodes([factory], args=[sys.argv[0]], process=True)
+    return run_nodes([factory], args=[sys.argv[0]], process=True), holder.get("n")
+
+
+def _child(role: str, steps: int, out: str) -> int:
+    rc, node = run_one_node(make_node(role, steps))
     if os.environ.get("IBEV_FLOOR_CPU"):  # diagnostics: CPU of this stand-in, all threads
         import resource
         ru = resource.getrusage(resource.RUSAGE_SELF)
         print(f"floor {role}: cpu {ru.ru_utime + ru.ru_stime:.2f} s", file=sys.stderr)
-    if role == "plant" and holder["n"].t_end is not None:
-        n = holder["n"]
-        Path(out).write_text(json.dumps({"per_step_s": (n.t_end - n.t_start) / steps}))
+    if role == "plant" and node is not None and node.t_end is not None:
+        Path(out).write_text(json.dumps({"per_step_s": (node.t_end - node.t_start) / steps}))
     return rc
 
 

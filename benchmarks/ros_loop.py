@@ -131,16 +131,9 @@ def ring_processes(trips: int, domain_id: int, executor: str = "events") -> list
 
 
 def _ring_child(index: int, trips: int, rtt_out: str) -> int:
-    from ibev_msgs_py.ros import run_nodes
-    holder = {}
-
-    def factory():
-        holder["n"] = _ring_node(index, trips)()
-        return holder["n"]
-
-    rc = run_nodes([factory], args=[sys.argv[0]], process=True)
-    if index == 0:
-        Path(rtt_out).write_text(json.dumps(holder["n"].rtts))
+    rc, node = ros_floor.run_one_node(_ring_node(index, trips))
+    if index == 0 and node is not None:
+        Path(rtt_out).write_text(json.dumps(node.rtts))
     return rc
 
 

@@ -129,11 +129,7 @@ def analyse_bag(path, rate_hz: Optional[float] = None, origin: Optional[str] = N
         name = names[topic]
         if name is None or name in (bagio.RUN_META_TOPIC, contract.ENERGY_INDICES):
             continue
-        got = fast.decode(name, raw) if name in mon.accepted and fast.handles(name) else None
-        if got is not None:
-            mon.feed_decoded(name, got[0], got[1], log_time_ns=t_ns)
-        else:
-            mon.feed(name, bagio.deserialize(raw, msgtype), log_time_ns=t_ns)
+        mon.feed_raw(name, raw, msgtype, fast, log_time_ns=t_ns)
     rep = mon.report()
     if inferred is not None:
         rep["rate_inferred"] = True

@@ -75,6 +75,7 @@ from ibev_msgs_py import contract
 from ibev_msgs_py.validate import (KNOWN_JOINTS, LIMITS, REJECT_REASONS,  # noqa: F401
                                    BurstThrottle, Rejected)
 from ibev_msgs_py.validate import decode as _decode
+from ibev_msgs_py.validate import stamp_of
 
 #: Joules per watt-hour (the runner's constant).
 J_PER_WH = indices.J_PER_WH
@@ -356,6 +357,28 @@ class RunMonitor:
             self._reject(topic, rej.reason)
             return rej
         return self._file(topic, stamp, values)
+
+    def feed_raw(self, topic: str, raw, msgtype: str, fast: Any = None,
+                 log_time_ns: Optional[int] = None) -> Tuple[Optional[Rejected], Optional[int]]:
+        """:meth:`feed` for serialized bytes (live and from a bag): through ``fast`` (an
+        :class:`ibev_energy.cdr_fast.FastDecoder`) where it gives a result, else decoded the
+        reference way (rosbags, then :func:`decode` in :meth:`feed`).
+
+        Returns
+        -------
+        rejection : Rejected or None
+        stamp_ns : int or None
+            The message's stamp when it was accepted (None otherwise).
+        """
+        got = (fast.decode(topic, raw) if fast is not None and topic in self.accepted
+               and fast.handles(topic) else None)
+        if got is not None:  # the one-pass decoder's result is decode()'s (cdr_fast)
+            rej = self.feed_decoded(topic, got[0], got[1], log_time_ns=log_time_ns)
+            return rej, (got[0] if rej is None else None)
+        from ibev_energy.bag import deserialize  # rosbags only where something declines
+        msg = deserialize(raw, msgtype)
+        rej = self.feed(topic, msg, log_time_ns=log_time_ns)
+        return rej, (stamp_of(topic, msg) if rej is None else None)
 
     def feed_decoded(self, topic: str, stamp_ns: int, values: Dict[str, float],
                      log_time_ns: Optional[int] = None) -> Optional[Rejected]:

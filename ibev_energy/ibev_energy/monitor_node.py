@@ -226,20 +226,12 @@ class EnergyMonitor(IbevNode):
         core, rec, fast = self.core, self.recorder, self.fast
         check_end = name in (contract.COMMAND, contract.PLANT_ENERGY, contract.PROFILE_END)
         ack = name == contract.PLANT_ENERGY and self.pub_ack is not None
-        decode = fast.decode if fast is not None and fast.handles(name) else None
 
         def on_raw(raw: bytes) -> None:
             if self._closed:
                 return
             t_ns = rec.write(resolved, raw)
-            got = None if decode is None else decode(name, raw)
-            if got is not None:  # the one-pass decoder's result is decode()'s (cdr_fast)
-                stamp_ns = got[0]
-                rej = core.feed_decoded(name, stamp_ns, got[1], log_time_ns=t_ns)
-            else:  # the reference path: rosbags decoder + validate.decode in feed()
-                msg = bagio.deserialize(raw, msgtype)
-                rej = core.feed(name, msg, log_time_ns=t_ns)
-                stamp_ns = convert.time_to_ns(msg.header.stamp) if ack and rej is None else 0
+            rej, stamp_ns = core.feed_raw(name, raw, msgtype, fast, log_time_ns=t_ns)
             if rej is not None:
                 self._warn(name, rej)
             elif ack:
