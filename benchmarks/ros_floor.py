@@ -23,7 +23,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import subprocess
 import sys
 import tempfile
 import time
@@ -210,7 +209,7 @@ def _msg_class(msgtype: str):
     return getattr(importlib.import_module(f"{pkg}.msg"), name)
 
 
-def floor_composed(steps: int, domain_id: int) -> float:
+def floor_composed(steps: int, domain_id: int, timeout_s: float = 900.0) -> float:
     """Seconds per step of the contract floor with the five nodes on one EventsExecutor."""
     import rclpy
     from ibev_msgs_py.ros import make_executor, spin_nodes
@@ -221,8 +220,8 @@ def floor_composed(steps: int, domain_id: int) -> float:
         ex = make_executor("events", context=ctx)
         for n in nodes:
             ex.add_node(n)
-        if not spin_nodes(nodes[-1:], ex, timeout_s=600):
-            raise RuntimeError("contract floor (composed) did not finish")
+        if not spin_nodes(nodes[-1:], ex, timeout_s=timeout_s):
+            raise RuntimeError(f"contract floor (composed) did not finish in {timeout_s:g} s")
         plant = nodes[-1]
         per_step = (plant.t_end - plant.t_start) / steps
         ex.shutdown()
@@ -233,41 +232,55 @@ def floor_composed(steps: int, domain_id: int) -> float:
         rclpy.try_shutdown(context=ctx)
 
 
-def floor_processes(steps: int, domain_id: int) -> float:
+def floor_processes(steps: int, domain_id: int, timeout_s: float = 900.0) -> float:
     """Seconds per step of the contract floor with one process per node."""
     env = dict(os.environ, ROS_DOMAIN_ID=str(domain_id), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "floor.json"
-        rc = run_children([[PY, __file__, "--child", r, "--steps", str(steps), "--out", str(out)]
-                           for r in ROLES], env)
-        if rc != 0:
-            raise RuntimeError(f"contract floor (processes): the plant stand-in exited {rc}")
+        run_children([[PY, __file__, "--child", r, "--steps", str(steps), "--out", str(out)]
+                      for r in ROLES], env, timeout_s)
         return json.loads(out.read_text())["per_step_s"]
 
 
 def run_children(cmds, env, timeout_s: float = 900.0) -> int:
     """Start ``cmds`` in order, wait for the last (the one that times), then give the others
     60 s to finish; whatever still runs is terminated (killed after 10 s), with a warning:
-    the timing is complete by then. The last one's exit code."""
-    procs = [subprocess.Popen(cmd, env=env) for cmd in cmds]
-    try:
-        rc = procs[-1].wait(timeout=timeout_s)
-        for p, cmd in zip(procs[:-1], cmds):
+    the timing is complete by then. The last one's exit code.
+
+    The children stay in this process's group (a ``killpg`` of the benchmark reaches them)
+    and get SIGTERM if this process dies. If the timed child does not end within
+    ``timeout_s``, or ends with a failure, every child is stopped and RuntimeError gives
+    each one's exit status and log tail.
+    """
+    from ibev_msgs_py import procs
+    with tempfile.TemporaryDirectory(prefix="ibev-bench-children-") as logs:
+        children = [procs.Child(cmd, env=env, log_dir=logs, name=f"child{i}-{cmd[3]}",
+                                own_group=False, merge_stderr=True)
+                    for i, cmd in enumerate(cmds)]
+        try:
             try:
-                p.wait(timeout=60)
-            except subprocess.TimeoutExpired:
-                print(f"warning: {' '.join(cmd[1:4])} still running 60 s after the timed "
-                      "process ended; terminated", file=sys.stderr, flush=True)
-        return rc
-    finally:
-        for p in procs:
-            if p.poll() is None:
-                p.terminate()
-        for p in procs:
-            try:
-                p.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                p.kill()
+                rc = children[-1].wait(timeout_s)
+            except procs.ChildTimeout:
+                raise RuntimeError(f"the timed child did not end within {timeout_s:g} s; "
+                                   "all stopped:\n" + _describe(children)) from None
+            for child in children[:-1]:
+                try:
+                    child.wait(60.0)
+                except procs.ChildTimeout:
+                    print(f"warning: {' '.join(child.cmd[1:4])} still running 60 s after the "
+                          "timed process ended; stopped", file=sys.stderr, flush=True)
+            if rc != 0:
+                raise RuntimeError(f"the timed child exited {rc}:\n" + _describe(children))
+            return rc
+        finally:
+            for child in children:
+                child.stop()
+
+
+def _describe(children) -> str:
+    for child in children:
+        child.stop()
+    return "\n".join(child.describe() for child in children)
 
 
 def run_one_node(node_cls):
@@ -297,6 +310,8 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--steps", type=int, default=3000)
     ap.add_argument("--mode", choices=("composed", "processes"), default="composed")
+    ap.add_argument("--timeout-s", type=float, default=900.0,
+                    help="fail (stopping every stand-in) when the timed run takes longer")
     ap.add_argument("--child", choices=ROLES, default=None, help=argparse.SUPPRESS)
     ap.add_argument("--out", default=None, help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
@@ -305,7 +320,7 @@ def main(argv=None) -> int:
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     domain = int(os.environ.get("ROS_DOMAIN_ID", "169"))
     f = floor_composed if a.mode == "composed" else floor_processes
-    per_step = f(a.steps, domain)
+    per_step = f(a.steps, domain, a.timeout_s)
     print(json.dumps({"mode": a.mode, "steps": a.steps, "per_step_ms": per_step * 1e3}))
     return 0
 

@@ -35,10 +35,11 @@ import json
 import os
 import re
 import resource
+import signal
 import statistics
-import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -48,8 +49,22 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import ros_floor  # noqa: E402  (benchmarks/ is not a package)
 
 
+#: A ring node that hears nothing for this long after its first token fails (s): the
+#: ring is broken (a neighbour ended early), and the benchmark reports it.
+RING_STALL_S = 60.0
+#: Token value that ends the ring: each node forwards it once and finishes.
+STOP_TOKEN = -1.0
+
+
 def _ring_node(index: int, trips: int, domain_in_process: bool = False):
-    """Build ring node ``index`` (0 starts and times the trips)."""
+    """Build ring node ``index`` (0 starts and times the trips).
+
+    Node 0 numbers its tokens (``position[0]``) and takes only the reply to the token it
+    sent last, so a warm-up re-send cannot put a second token in the timing: a stale copy
+    that comes back is dropped. After ``trips`` timed trips it sends the stop token; nodes 1
+    and 2 forward it and finish. A node whose upstream publisher has gone, or that hears
+    nothing for RING_STALL_S, ends too (failing): no node waits for a ring that is broken.
+    """
     from sensor_msgs.msg import JointState
 
     from ibev_msgs_py.ros import IbevNode, matched_pubs, matched_subs
@@ -61,46 +76,66 @@ def _ring_node(index: int, trips: int, domain_in_process: bool = False):
             self.inp = self.sub(JointState, f"ring/hop{index}", self._on)
             self.rtts = []
             self.t_sent = 0.0
+            self.msg = JointState(name=[f"j{i}" for i in range(16)])
+            self.msg.position = [float(i) for i in range(16)]
+            self.seq = 0  # node 0: the token in flight
+            self.heard = False
+            self.t_heard = time.monotonic()
+            self._retry = None
             if index == 0:
                 self.when_ready([("out", matched_subs(self.out, 1)),
                                  ("in", matched_pubs(self.inp, 1))], self._warm, 60.0)
-            self.msg = JointState(name=[f"j{i}" for i in range(16)])
-            self.msg.position = [float(i) for i in range(16)]
-            self.count = 0
+            self.create_timer(0.5, self.guard(self._check_ring))
+
+        def _send(self, token: float, msg=None):
+            msg = self.msg if msg is None else msg
+            msg.position[0] = token
+            self.t_sent = time.perf_counter()
+            self.out.publish(msg)
 
         def _warm(self):
-            # the other two nodes may still be matching their hop: retry until one returns
-            self.t_sent = time.perf_counter()
-            self.out.publish(self.msg)
-            self._retry = self.create_timer(0.5, self._resend)
+            # the other two may still be matching their hops: re-send until one returns
+            self._send(0.0)
+            self._retry = self.create_timer(0.5, lambda: self._send(float(self.seq)))
 
-        def _resend(self):
-            if self.count == 0:
-                self.out.publish(self.msg)
+        def _check_ring(self):
+            if self.done.done():
+                return
+            quiet_s = time.monotonic() - self.t_heard
+            if self.heard and self.inp.get_publisher_count() == 0:
+                self.fail(f"ring{index}: the upstream node ended before the stop token")
+            elif self.heard and quiet_s > RING_STALL_S:
+                self.fail(f"ring{index}: nothing heard for {quiet_s:.0f} s")
 
         def _on(self, msg):
+            self.heard, self.t_heard = True, time.monotonic()
+            token = msg.position[0]
             if index != 0:
                 self.out.publish(msg)
-                self.count += 1
-                if self.count >= trips + 1 and self.count > 0:
+                if token == STOP_TOKEN:
                     self.finish()
                 return
             now = time.perf_counter()
-            if self.count > 0:
-                self.rtts.append(now - self.t_sent)
-            else:
-                self.destroy_timer(self._retry)
-            self.count += 1
-            if self.count > trips:
+            if token == STOP_TOKEN:
                 self.finish()
                 return
-            self.t_sent = time.perf_counter()
-            self.out.publish(msg)
+            if token != self.seq:
+                return  # a stale copy of a re-sent token
+            if self.seq == 0:
+                self.destroy_timer(self._retry)  # the ring is closed: time from here on
+            else:
+                self.rtts.append(now - self.t_sent)
+            self.seq += 1
+            if self.seq > trips:
+                self._send(STOP_TOKEN)
+                self._retry = self.create_timer(0.5, lambda: self._send(STOP_TOKEN))
+                return
+            self._send(float(self.seq), msg)
 
     return RingNode
 
 
-def ring_in_process(trips: int, domain_id: int) -> list:
+def ring_in_process(trips: int, domain_id: int, timeout_s: float = 900.0) -> list:
     import rclpy
     from ibev_msgs_py.ros import make_executor, spin_nodes
     ctx = rclpy.Context()
@@ -110,7 +145,8 @@ def ring_in_process(trips: int, domain_id: int) -> list:
         ex = make_executor("events", context=ctx)
         for n in nodes:
             ex.add_node(n)
-        spin_nodes(nodes[:1], ex, timeout_s=600)
+        if not spin_nodes(nodes[:1], ex, timeout_s=timeout_s):
+            raise RuntimeError(f"ring (composed) did not finish in {timeout_s:g} s")
         rtts = list(nodes[0].rtts)
         ex.shutdown()
         for n in nodes:
@@ -120,13 +156,14 @@ def ring_in_process(trips: int, domain_id: int) -> list:
         rclpy.try_shutdown(context=ctx)
 
 
-def ring_processes(trips: int, domain_id: int, executor: str = "events") -> list:
+def ring_processes(trips: int, domain_id: int, timeout_s: float = 900.0,
+                   executor: str = "events") -> list:
     env = dict(os.environ, ROS_DOMAIN_ID=str(domain_id), IBEV_EXECUTOR=executor,
                ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "rtts.json"
         ros_floor.run_children([[PY, __file__, "--ring-child", str(i), "--trips", str(trips),
-                                 "--rtt-out", str(out)] for i in (1, 2, 0)], env)
+                                 "--rtt-out", str(out)] for i in (1, 2, 0)], env, timeout_s)
         return json.loads(out.read_text())
 
 
@@ -137,18 +174,37 @@ def _ring_child(index: int, trips: int, rtt_out: str) -> int:
     return rc
 
 
-def run_measured(cmd, env=None):
+def run_measured(cmd, env=None, timeout_s: float = 3600.0):
     """Run ``cmd``; return (returncode, stderr text, peak RSS in MiB of its largest process).
 
     ``os.wait4`` gives the rusage of that one child including the descendants it waited for
     (run_cycle.sh waits for every node), so each run's figure is its own, not cumulative.
+    The child stays in this process's group and gets SIGTERM if this process dies; past
+    ``timeout_s`` it gets SIGTERM (run_cycle.sh then stops its nodes), SIGKILL 30 s later.
     """
-    with tempfile.TemporaryFile("w+") as err:
-        proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=err, env=env)
-        _, status, usage = os.wait4(proc.pid, 0)
-        proc.returncode = os.waitstatus_to_exitcode(status)
-        err.seek(0)
-        return proc.returncode, err.read(), usage.ru_maxrss / 1024.0
+    from ibev_msgs_py import procs
+    with tempfile.TemporaryDirectory(prefix="ibev-bench-run-") as logs:
+        child = procs.Child(cmd, env=env, log_dir=logs, name="run", own_group=False)
+
+        def stop():
+            for sig, wait_s in ((signal.SIGTERM, 30.0), (signal.SIGKILL, 0.0)):
+                try:
+                    os.kill(child.pid, sig)
+                except ProcessLookupError:
+                    return
+                if done.wait(wait_s):
+                    return
+
+        done = threading.Event()
+        timer = threading.Timer(timeout_s, stop)
+        timer.start()
+        try:
+            _, status, usage = os.wait4(child.pid, 0)
+        finally:
+            done.set()
+            timer.cancel()
+        child.proc.returncode = os.waitstatus_to_exitcode(status)
+        return child.proc.returncode, child.stderr, usage.ru_maxrss / 1024.0
 
 
 def run_cycle(mode: str, cycle: str, rate_hz: float, out: Path):
@@ -173,6 +229,8 @@ def main(argv=None) -> int:
     ap.add_argument("--rate-hz", type=float, default=100.0)
     ap.add_argument("--skip-runs", action="store_true",
                     help="only the bounds (three rounds back to back)")
+    ap.add_argument("--timeout-s", type=float, default=900.0,
+                    help="fail (stopping every child) when one bound measurement takes longer")
     ap.add_argument("--ring-child", type=int, default=None, help=argparse.SUPPRESS)
     ap.add_argument("--rtt-out", default=None, help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
@@ -196,10 +254,11 @@ def main(argv=None) -> int:
     rounds = []
 
     def measure_bounds(label: str) -> None:
-        r = {"ring_composed": statistics.median(ring_in_process(a.trips, domain)),
-             "ring_processes": statistics.median(ring_processes(a.trips, domain)),
-             "floor_composed": ros_floor.floor_composed(a.floor_steps, domain),
-             "floor_processes": ros_floor.floor_processes(a.floor_steps, domain)}
+        t = a.timeout_s
+        r = {"ring_composed": statistics.median(ring_in_process(a.trips, domain, t)),
+             "ring_processes": statistics.median(ring_processes(a.trips, domain, t)),
+             "floor_composed": ros_floor.floor_composed(a.floor_steps, domain, t),
+             "floor_processes": ros_floor.floor_processes(a.floor_steps, domain, t)}
         rounds.append(r)
         print(f"bounds ({label}), ms per step: bare ring composed {r['ring_composed'] * 1e3:.3f}, "
               f"processes {r['ring_processes'] * 1e3:.3f}; contract floor composed "

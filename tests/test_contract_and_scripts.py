@@ -2,10 +2,11 @@
 
 import os
 import pathlib
-import subprocess
 import time
 
 import pytest
+
+from ibev_msgs_py import procs
 
 from ibev_msgs_py import contract
 
@@ -46,13 +47,11 @@ def test_bad_rates_are_rejected_with_the_accepted_range(bad):
 
 def test_second_setup_run_is_a_fast_no_op():
     t0 = time.monotonic()
-    out = subprocess.run(["bash", str(ROOT / "scripts/setup.sh")], capture_output=True, text=True,
-                         timeout=600)
-    assert out.returncode == 0, out.stderr
+    out = procs.run(["bash", ROOT / "scripts/setup.sh"], 1200.0)
+    assert out.returncode == 0, out.describe()
     t1 = time.monotonic()
-    out = subprocess.run(["bash", str(ROOT / "scripts/setup.sh")], capture_output=True, text=True,
-                         timeout=60)
-    assert out.returncode == 0, out.stderr
+    out = procs.run(["bash", ROOT / "scripts/setup.sh"], 300.0)
+    assert out.returncode == 0, out.describe()
     assert time.monotonic() - t1 < 5.0, "a setup.sh run with nothing to do must take seconds"
     assert out.stderr.strip() == "", f"a no-op setup.sh should be silent, printed: {out.stderr}"
     assert t1 > t0
@@ -64,16 +63,14 @@ def test_setup_refuses_a_too_old_python(tmp_path):
                     "exit 1\n")
     fake.chmod(0o755)
     env = dict(os.environ, PYTHON=str(fake), IBEV_VENV=str(tmp_path / "venv"))
-    out = subprocess.run(["bash", str(ROOT / "scripts/setup.sh")], capture_output=True, text=True,
-                         env=env, timeout=60)
+    out = procs.run(["bash", ROOT / "scripts/setup.sh"], 300.0, env=env)
     assert out.returncode == 2
     assert "Python 3.8.10 is too old" in out.stderr and "3.11" in out.stderr
 
 
 def test_run_cycle_help_documents_every_option():
-    out = subprocess.run(["bash", str(ROOT / "scripts/run_cycle.sh"), "--help"], capture_output=True,
-                         text=True, timeout=120)
-    assert out.returncode == 0, out.stderr
+    out = procs.run(["bash", ROOT / "scripts/run_cycle.sh", "--help"], 300.0)
+    assert out.returncode == 0, out.describe()
     for opt in ["--model", "--cycle", "--estimator", "--mode", "--rate-hz", "--noise", "--seed",
                 "--out"]:
         assert opt in out.stdout, f"--help does not document {opt}"
@@ -85,7 +82,6 @@ def test_run_cycle_help_documents_every_option():
     (["--frobnicate"], "--model"),
 ])
 def test_run_cycle_rejects_unknown_options_and_values(args, accepted):
-    out = subprocess.run(["bash", str(ROOT / "scripts/run_cycle.sh"), *args], capture_output=True,
-                         text=True, timeout=120)
+    out = procs.run(["bash", ROOT / "scripts/run_cycle.sh", *args], 300.0)
     assert out.returncode != 0
     assert accepted in out.stderr

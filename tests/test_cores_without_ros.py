@@ -6,8 +6,9 @@ anything inside a ``ros`` subpackage. Everything else is core and must import wi
 
 import json
 import pathlib
-import subprocess
 import sys
+
+from ibev_msgs_py import procs
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 PACKAGES = ["ibev_msgs_py", "ibev_profiles", "ibev_plant", "ibev_estimator",
@@ -61,9 +62,8 @@ def test_there_are_core_modules_in_every_package():
 
 def test_every_core_module_imports_without_rclpy():
     mods = core_modules()
-    out = subprocess.run([sys.executable, "-c", BLOCKER, json.dumps(mods)],
-                         capture_output=True, text=True, timeout=300, cwd="/")
-    assert out.returncode == 0, out.stderr
+    out = procs.run([sys.executable, "-c", BLOCKER, json.dumps(mods)], 900.0, cwd="/")
+    assert out.returncode == 0, out.describe()
     result = json.loads(out.stdout.strip().splitlines()[-1])
     assert result["failed"] == {}, "core modules need rclpy or fail to import:\n" + "\n".join(
         f"{m}:\n{tb}" for m, tb in result["failed"].items())
@@ -72,8 +72,7 @@ def test_every_core_module_imports_without_rclpy():
 
 def test_the_blocker_really_blocks_rclpy():
     # guard against a blocker that silently lets rclpy through (the test above would then prove nothing)
-    out = subprocess.run([sys.executable, "-c", BLOCKER, json.dumps(["rclpy"])],
-                         capture_output=True, text=True, timeout=120, cwd="/")
+    out = procs.run([sys.executable, "-c", BLOCKER, json.dumps(["rclpy"])], 600.0, cwd="/")
     result = json.loads(out.stdout.strip().splitlines()[-1])
     assert "rclpy" in result["failed"]
     assert "blocked" in result["failed"]["rclpy"]

@@ -3,10 +3,11 @@
 import json
 import os
 import shutil
-import subprocess
 import sys
 
 import pytest
+
+from ibev_msgs_py import procs
 
 WLTC3B_KM = 23.266  # regulation trace, sum of the 1 Hz samples / 3600 (UN GTR No. 15)
 
@@ -23,8 +24,8 @@ def _ibev_sim():
 def test_wltc3b_distance_energy_and_speed(model, estimator):
     cmd = _ibev_sim() + ["--model", model, "--cycle", "wltc3b", "--estimator", estimator,
                          "--json", "--quiet"]
-    res = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
-    assert res.returncode == 0, res.stderr
+    res = procs.run(cmd, 900.0)
+    assert res.returncode == 0, res.describe()
     assert res.stderr == ""  # --quiet
     lines = res.stdout.strip().splitlines()
     assert len(lines) == 1
@@ -43,8 +44,8 @@ def test_progress_goes_to_stderr_for_long_runs(tmp_path):
     # reference engine at 50 Hz: 90,000 Python-loop steps, several seconds -> progress lines
     cmd = _ibev_sim() + ["--model", "IMK-1", "--cycle", "wltc3b", "--estimator", "none",
                          "--engine", "reference", "--rate-hz", "50", "--json"]
-    res = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
-    assert res.returncode == 0, res.stderr
+    res = procs.run(cmd, 900.0)
+    assert res.returncode == 0, res.describe()
     assert "[ibev-sim]" in res.stderr and "step 90000/90000" in res.stderr
     assert json.loads(res.stdout)["engine"] == "reference"
 

@@ -36,7 +36,6 @@ complete before the last genuine command.
 import io
 import json
 import math
-import subprocess
 import sys
 from pathlib import Path
 from types import SimpleNamespace
@@ -55,13 +54,13 @@ from std_msgs.msg import Header  # noqa: E402
 
 from ibev_msgs_py import contract as C  # noqa: E402
 from ibev_msgs_py import convert, inputs_report, validate  # noqa: E402
-from ibev_msgs_py.ros import (IbevNode, make_executor, matched_subs,  # noqa: E402
-                              print_input_summaries, spin_nodes)
+from ibev_msgs_py import procs  # noqa: E402
+from ibev_msgs_py.ros import (IbevNode, make_executor, matched_pubs,  # noqa: E402
+                              matched_subs, print_input_summaries, spin_nodes)
 
 pytestmark = pytest.mark.ros
 
 ROOT = Path(__file__).resolve().parents[1]
-DOMAINS = {"clean": 101, "bad": 102, "ahead": 103}
 RATE_HZ = 100.0
 DT = C.dt_ns_from_rate(RATE_HZ)
 K_A, K_B = 30, 120  # clock steps that trigger the two bursts after the start
@@ -146,13 +145,20 @@ class Injector(IbevNode):
         self.clock_k = -1
         self.end_queue = []
         self.pubs = {t: self.pub(TYPES[t], t) for t in SUBSCRIBERS}
-        for t in COPIED:
-            self.sub(TYPES[t], t, lambda msg, t=t: self._keep(t, msg))
+        copy_subs = {t: self.sub(TYPES[t], t, lambda msg, t=t: self._keep(t, msg))
+                     for t in COPIED}
         checks = []
         for t, pub in self.pubs.items():
             subs = PRESTART_STATE_SUBSCRIBERS if t == C.PLANT_STATE else SUBSCRIBERS[t]
             want = len(self._present(subs)) + (t in COPIED)  # + our own subscription
             checks.append((f"{want} subscriber(s) of {t}", matched_subs(pub, want)))
+        # Our readers must have matched the genuine writers too before the loop may start
+        # (it waits for our clock subscription, armed after this): a writer that has matched
+        # a reader the reader side does not know yet gets its samples there only after a
+        # heartbeat period, and a burst would then find no genuine copy to send.
+        for t, sub in copy_subs.items():
+            want = 1 + (t in self.pubs)  # the genuine writer, + our own
+            checks.append((f"our {t} reader matched {want} writer(s)", matched_pubs(sub, want)))
         self.when_ready(checks, self._prestart, 60.0)
 
     # -- bookkeeping -------------------------------------------------------------
@@ -456,7 +462,8 @@ def run_loop(base: Path, mode: str):
                "controller": (ControllerNode, ControllerNodeParams),
                "energy_monitor": (EnergyMonitor, MonitorNodeParams)}
     ctx = rclpy.Context()
-    rclpy.init(context=ctx, domain_id=DOMAINS[mode])
+    domain, lock = procs.hold_ros_domain()
+    rclpy.init(context=ctx, domain_id=domain)
     fake = [0.0]
     warnings = {}
     try:
@@ -481,7 +488,7 @@ def run_loop(base: Path, mode: str):
         ex = make_executor("events", context=ctx)
         for node in list(nodes.values()) + ([injector] if injector else []):
             ex.add_node(node)
-        finished = spin_nodes(list(nodes.values()), ex, timeout_s=60.0)
+        finished = spin_nodes(list(nodes.values()), ex, timeout_s=600.0)
         buf = io.StringIO()
         print_input_summaries([nodes[n] for n in LOOP_NODES], buf)
         out = SimpleNamespace(
@@ -500,6 +507,7 @@ def run_loop(base: Path, mode: str):
             node.destroy_node()
     finally:
         rclpy.try_shutdown(context=ctx)
+        lock.close()
     if monitor:
         out.report = json.loads((run_dir / "report.json").read_text())
     return out
@@ -628,9 +636,8 @@ def test_ibev_inputs_lines_merge_into_report_json(runs):
     # the run_cycle.sh step: node stdout lands in run.log; merge it into report.json
     log = "[run_cycle] start\n" + r.summaries + "IBEV_INPUTS {truncated\n"
     (r.run_dir / "run.log").write_text(log)
-    res = subprocess.run([sys.executable, "-m", "ibev_msgs_py.inputs_report", str(r.run_dir)],
-                         capture_output=True, text=True, timeout=60)
-    assert res.returncode == 0, res.stderr
+    res = procs.run([sys.executable, "-m", "ibev_msgs_py.inputs_report", r.run_dir], 300.0)
+    assert res.returncode == 0, res.describe()
     merged = json.loads((r.run_dir / "report.json").read_text())
     assert merged["input_rejections"] == rejections
     assert merged["input_rejections_total"] == sum(
@@ -639,44 +646,35 @@ def test_ibev_inputs_lines_merge_into_report_json(runs):
     assert {k: merged[k] for k in r.report} == r.report  # nothing else changed
 
 
-@pytest.mark.parametrize("sig,domain_id", [("SIGTERM", 104), ("SIGINT", 105)])
-def test_a_stopped_node_process_prints_its_counts(sig, domain_id):
+@pytest.mark.parametrize("sig", ["SIGTERM", "SIGINT"])
+def test_a_stopped_node_process_prints_its_counts(sig, ros_env, ros_context):
     """The ``plant`` console script, stopped by a signal before the run starts, prints its
     IBEV_INPUTS line (exit 0) with the bad command it got."""
-    import os
     import signal
     import time
 
-    env = dict(os.environ, ROS_DOMAIN_ID=str(domain_id), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST",
-               PYTHONUNBUFFERED="1")
-    proc = subprocess.Popen([str(Path(sys.executable).parent / "plant"), "--ros-args", "-p",
-                             "ready_timeout_s:=120.0"], env=env, stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, text=True)
-    ctx = rclpy.Context()
-    rclpy.init(context=ctx, domain_id=domain_id)
-    node = rclpy.create_node("bad_controller", context=ctx)
+    from ibev_msgs_py.ros import topic_qos
+    plant = procs.Child([Path(sys.executable).parent / "plant", "--ros-args", "-p",
+                         "ready_timeout_s:=600.0"], env=ros_env(PYTHONUNBUFFERED=1),
+                        name="plant", merge_stderr=True)
+    node = rclpy.create_node("bad_controller", context=ros_context)
     try:
-        from ibev_msgs_py.ros import topic_qos
         pub = node.create_publisher(Vector3Stamped, C.COMMAND, topic_qos(C.COMMAND))
-        deadline = time.monotonic() + 30.0
+        deadline = time.monotonic() + 300.0
         while pub.get_subscription_count() < 1:
-            assert time.monotonic() < deadline and proc.poll() is None, "plant not matched"
+            assert time.monotonic() < deadline and plant.running(), \
+                "plant not matched\n" + plant.describe()
             time.sleep(0.01)  # polling a count, not waiting for an effect
         pub.publish(convert.command_to_msg(0, math.nan, 0.0, 0.0))
-        seen = []
-        while not any("rejected control/command: nonfinite" in ln for ln in seen):
-            assert time.monotonic() < deadline, "".join(seen)
-            seen.append(proc.stdout.readline())
-        proc.send_signal(getattr(signal, sig))
-        rest, _ = proc.communicate(timeout=20.0)
-        assert proc.returncode == 0, "".join(seen) + rest
+        while "rejected control/command: nonfinite" not in plant.stdout:
+            assert time.monotonic() < deadline and plant.running(), plant.describe()
+            time.sleep(0.01)
+        plant.signal(getattr(signal, sig))
+        assert plant.wait(120.0) == 0, plant.describe()
     finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
+        plant.stop()
         node.destroy_node()
-        rclpy.try_shutdown(context=ctx)
-    lines = [ln for ln in ("".join(seen) + rest).splitlines() if ln.startswith("IBEV_INPUTS ")]
+    lines = [ln for ln in plant.stdout.splitlines() if ln.startswith("IBEV_INPUTS ")]
     assert len(lines) == 1
     assert json.loads(lines[0][len("IBEV_INPUTS "):]) == {
         "node": "/plant", "rejected": {C.COMMAND: {"nonfinite": 1}}, "rejected_total": 1}

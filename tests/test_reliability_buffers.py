@@ -12,7 +12,6 @@
 
 from __future__ import annotations
 
-import time
 
 import numpy as np
 import pytest
@@ -49,26 +48,16 @@ def test_bound_keeps_the_newest_steps_and_counts_the_rest():
 
 # --------------------------------------------------------------------- nodes, over DDS
 @pytest.fixture
-def ros_context():
-    rclpy = pytest.importorskip("rclpy")
-    ctx = rclpy.Context()
-    rclpy.init(context=ctx, domain_id=25)
+def ros_nodes(ros_context):
+    """(context, list of nodes destroyed at the end)."""
     made = []
-    yield ctx, made
+    yield ros_context, made
     for n in made:
         n.destroy_node()
-    rclpy.try_shutdown(context=ctx)
-
-
-def _spin_until(ex, cond, what, timeout_s=60.0):
-    t_end = time.monotonic() + timeout_s
-    while not cond():
-        assert time.monotonic() < t_end, f"timeout waiting for {what}"
-        ex.spin_once(timeout_sec=0.01)
 
 
 @pytest.mark.ros
-def test_realtime_controller_fed_references_only_stays_bounded(ros_context):
+def test_realtime_controller_fed_references_only_stays_bounded(ros_nodes, spin_until):
     import rclpy
     from geometry_msgs.msg import TwistStamped, Vector3Stamped
     from sensor_msgs.msg import JointState
@@ -81,7 +70,7 @@ def test_realtime_controller_fed_references_only_stays_bounded(ros_context):
         def step(self, x_hat, r):
             return 0.25
 
-    ctx, made = ros_context
+    ctx, made = ros_nodes
     keep = 40
     ctl = ControllerNode(core=Law(), state_names=("v_mps",), speed_to_output=8.0,
                          params=ControllerNodeParams(linear_model_path="-", time_mode="realtime",
@@ -99,12 +88,12 @@ def test_realtime_controller_fed_references_only_stays_bounded(ros_context):
     ex = make_executor("single", context=ctx)
     ex.add_node(ctl)
     ex.add_node(drv)
-    _spin_until(ex, lambda: ctl.armed, "the controller armed")
+    spin_until(ex, lambda: ctl.armed, "the controller armed")
     n_refs = 600
     sizes = []
     for k in range(n_refs):  # lock-step: each reference taken before the next is sent
         pub_ref.publish(convert.speed_to_msg(k * DT_NS, 5.0))
-        _spin_until(ex, lambda: ctl.inputs.newest(contract.SPEED_REFERENCE) == k, f"ref {k}")
+        spin_until(ex, lambda: ctl.inputs.newest(contract.SPEED_REFERENCE) == k, f"ref {k}")
         sizes.append(len(ctl.refs))
     assert max(sizes) == keep + 1 and len(ctl.refs) == keep + 1
     assert sorted(ctl.refs) == [k * DT_NS for k in range(n_refs - keep - 1, n_refs)]
@@ -112,13 +101,13 @@ def test_realtime_controller_fed_references_only_stays_bounded(ros_context):
     assert cmds == [] and ctl.steps == 0  # no state, no command
     newest = (n_refs - 1) * DT_NS
     pub_state.publish(convert.labelled_to_msg(newest, ["v_mps"], np.array([1.0])))
-    _spin_until(ex, lambda: cmds, "the command of the newest reference")
+    spin_until(ex, lambda: cmds, "the command of the newest reference")
     assert cmds == [newest] and ctl.refs == {} and ctl.states == {}
     # states without references (the profile stopped): bounded the same way
     for j in range(1, 200):
         stamp = newest + j * DT_NS
         pub_state.publish(convert.labelled_to_msg(stamp, ["v_mps"], np.array([1.0])))
-        _spin_until(ex, lambda: ctl.inputs.newest(contract.ESTIMATE) == n_refs - 1 + j,
+        spin_until(ex, lambda: ctl.inputs.newest(contract.ESTIMATE) == n_refs - 1 + j,
                     f"state {j}")
     assert len(ctl.states) == keep + 1
     assert ctl.inputs.dropped[contract.ESTIMATE] == 199 - keep - 1
@@ -129,7 +118,8 @@ def test_realtime_controller_fed_references_only_stays_bounded(ros_context):
 
 
 @pytest.mark.ros
-def test_realtime_estimator_without_x0_buffers_a_bounded_number_of_samples(ros_context):
+def test_realtime_estimator_without_x0_buffers_a_bounded_number_of_samples(ros_nodes,
+                                                                          spin_until):
     import rclpy
     from geometry_msgs.msg import Vector3Stamped
     from sensor_msgs.msg import JointState
@@ -138,7 +128,7 @@ def test_realtime_estimator_without_x0_buffers_a_bounded_number_of_samples(ros_c
     from ibev_msgs_py import convert
     from ibev_msgs_py.ros import make_executor, topic_qos
 
-    ctx, made = ros_context
+    ctx, made = ros_nodes
     keep = 30
     est = EstimatorNode(core_factory=lambda x0: None, state_names=("v_mps",),
                         params=EstimatorNodeParams(linear_model_path="-", time_mode="realtime",
@@ -153,11 +143,11 @@ def test_realtime_estimator_without_x0_buffers_a_bounded_number_of_samples(ros_c
     ex = make_executor("single", context=ctx)
     ex.add_node(est)
     ex.add_node(drv)
-    _spin_until(ex, lambda: pub_js.get_subscription_count() >= 1, "the estimator's samples")
+    spin_until(ex, lambda: pub_js.get_subscription_count() >= 1, "the estimator's samples")
     n = 300
     for k in range(n):
         pub_js.publish(convert.joint_states_to_msg(k * DT_NS, ["motor"], [0.0], [1.0], [0.0]))
-        _spin_until(ex, lambda: est.inputs.newest(contract.JOINT_STATES) == k, f"sample {k}")
+        spin_until(ex, lambda: est.inputs.newest(contract.JOINT_STATES) == k, f"sample {k}")
     assert est.core is None and len(est.meas) == keep + 1
     assert est.inputs.dropped == {contract.JOINT_STATES: n - keep - 1}
     ex.shutdown()

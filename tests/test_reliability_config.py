@@ -11,22 +11,20 @@ parameter file (through the plant's ``params_path`` and through ``ibev-linearize
 
 import json
 import os
-import subprocess
 from pathlib import Path
 
 import pytest
 
+from ibev_msgs_py import procs
+
 ROOT = Path(__file__).resolve().parents[1]
 SCRIPT = ROOT / "scripts" / "run_cycle.sh"
 VEHICLE = ROOT / "config" / "molina_itb3_liion.yaml"
-DOMAIN_ID = 64  # no node should start; the id is set all the same (task C: 60-99)
 
 
-def run_cycle(args, timeout=120):
-    env = dict(os.environ, ROS_DOMAIN_ID=str(DOMAIN_ID),
-               ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST", MPLBACKEND="Agg")
-    return subprocess.run(["bash", str(SCRIPT), *args], env=env, capture_output=True,
-                          text=True, timeout=timeout)
+def run_cycle(args, timeout_s=600.0):
+    """run_cycle.sh on the suite's own domain (no node should start)."""
+    return procs.run(["bash", SCRIPT, *args], timeout_s, env=dict(os.environ, MPLBACKEND="Agg"))
 
 
 def params_file(path: Path, text: str) -> Path:

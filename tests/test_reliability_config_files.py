@@ -9,13 +9,13 @@ node is built still prints its traceback and exits 1 (``run_nodes`` in a subproc
 
 from __future__ import annotations
 
-import os
-import subprocess
 import sys
 import textwrap
 from pathlib import Path
 
 import pytest
+
+from ibev_msgs_py import procs
 
 pytest.importorskip("rclpy")
 
@@ -25,9 +25,9 @@ PLANT_ACCEPTED = "accepted: YAML parameter file"
 MODEL_ACCEPTED = "accepted: a JSON object (ibev-linearize --json) with A (n x n)"
 
 
-def _run(cmd, domain_id, timeout=90):
-    env = dict(os.environ, ROS_DOMAIN_ID=str(domain_id), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
-    return subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=timeout)
+def _run(cmd, timeout_s=600.0):
+    """A node process on the suite's own domain; it should exit at once."""
+    return procs.run(cmd, timeout_s)
 
 
 def _assert_parameter_error(res, *parts):
@@ -57,21 +57,21 @@ def files(tmp_path_factory):
 ])
 def test_plant_params_path_malformed_exits_2(files, name, detail):
     path = files / name
-    res = _run([str(BIN / "plant"), "--ros-args", "-p", f"params_path:={path}"], 17)
+    res = _run([str(BIN / "plant"), "--ros-args", "-p", f"params_path:={path}"])
     _assert_parameter_error(res, f"node plant: parameter params_path = '{path}': {detail}",
                             PLANT_ACCEPTED)
 
 
-@pytest.mark.parametrize("exe,name,detail,domain_id", [
-    ("estimator", "bad.json", "is not JSON (Expecting ',' delimiter", 18),
-    ("estimator", "types.json", "TypeError: object of type 'int' has no len()", 19),
-    ("controller", "types.json", "TypeError: object of type 'int' has no len()", 20),
-    ("controller", "x_op.json", "x_op: 3 entries, expected 2", 21),
-    ("controller", "missing.json", "does not exist", 22),
+@pytest.mark.parametrize("exe,name,detail", [
+    ("estimator", "bad.json", "is not JSON (Expecting ',' delimiter"),
+    ("estimator", "types.json", "TypeError: object of type 'int' has no len()"),
+    ("controller", "types.json", "TypeError: object of type 'int' has no len()"),
+    ("controller", "x_op.json", "x_op: 3 entries, expected 2"),
+    ("controller", "missing.json", "does not exist"),
 ])
-def test_linear_model_path_malformed_exits_2(files, exe, name, detail, domain_id):
+def test_linear_model_path_malformed_exits_2(files, exe, name, detail):
     path = files / name
-    res = _run([str(BIN / exe), "--ros-args", "-p", f"linear_model_path:={path}"], domain_id)
+    res = _run([str(BIN / exe), "--ros-args", "-p", f"linear_model_path:={path}"])
     _assert_parameter_error(res, f"node {exe}: parameter linear_model_path = '{path}': {detail}",
                             MODEL_ACCEPTED)
 
@@ -107,7 +107,7 @@ BUILD = textwrap.dedent("""
     ("zero", 1, "ZeroDivisionError: division by zero"),
 ])
 def test_bug_while_building_keeps_its_traceback(case, rc, expect):
-    res = _run([sys.executable, "-c", BUILD, case, "t.csv"], 23)
+    res = _run([sys.executable, "-c", BUILD, case, "t.csv"])
     assert res.returncode == rc, res.stderr[-3000:]
     assert expect in res.stderr
     assert ("Traceback" in res.stderr) == (rc == 1)
@@ -119,6 +119,6 @@ def test_plant_params_path_with_a_non_numeric_value_exits_2(files):
     text = src.read_text()
     assert "value: 0.078, tag: printed" in text
     path.write_text(text.replace("value: 0.078, tag: printed", 'value: "abc", tag: printed', 1))
-    res = _run([str(BIN / "plant"), "--ros-args", "-p", f"params_path:={path}"], 24)
+    res = _run([str(BIN / "plant"), "--ros-args", "-p", f"params_path:={path}"])
     _assert_parameter_error(res, f"node plant: parameter params_path = '{path}': TypeError: "
                             "motor.k_t_nm_per_a: expected a number", PLANT_ACCEPTED)

@@ -16,12 +16,13 @@ import dataclasses
 import os
 import re
 import signal
-import subprocess
 import sys
 import time
 from pathlib import Path
 
 import pytest
+
+from ibev_msgs_py import procs
 
 ROOT = Path(__file__).resolve().parents[1]
 SCRIPT = ROOT / "scripts" / "run_cycle.sh"
@@ -95,22 +96,24 @@ def test_run_cycle_gives_its_nodes_localhost_and_a_domain_of_its_own(tmp_path):
     env["MPLBACKEND"] = "Agg"
     out = tmp_path / "run"
     # wltc3b: 180000 steps, minutes of work: the nodes are alive while this test reads them
-    proc = subprocess.Popen(["bash", str(SCRIPT), "--cycle", "wltc3b", "--mode", "processes",
-                             "--out", str(out)], env=env, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.PIPE, text=True)
+    run = procs.Child(["bash", SCRIPT, "--cycle", "wltc3b", "--mode", "processes",
+                       "--out", out], env=env, log_dir=tmp_path, name="run_cycle",
+                      extra_logs=[out / "run.log"])
     try:
-        t_end = time.monotonic() + 120
+        t_end = time.monotonic() + 300
         children = {}
-        while len(children) < len(NODES) and time.monotonic() < t_end \
-                and proc.poll() is None:
-            children = node_children(proc.pid)
+        while len(children) < len(NODES) and time.monotonic() < t_end and run.running():
+            children = node_children(run.pid)
             time.sleep(0.05)
-        assert sorted(children) == sorted(NODES), (children, proc.poll())
+        assert sorted(children) == sorted(NODES), (children, run.describe())
         envs = {name: environ_of(pid) for name, pid in children.items()}
     finally:
-        proc.send_signal(signal.SIGTERM)  # run_cycle.sh stops its nodes by PID
-        _, err = proc.communicate(timeout=90)
-    assert proc.returncode != 0, err[-2000:]  # interrupted on purpose
+        run.signal(signal.SIGTERM)  # run_cycle.sh stops its nodes by PID
+        try:
+            run.wait(120.0)
+        finally:
+            run.stop()
+    assert run.returncode != 0, run.describe()  # interrupted on purpose
     domains = {e.get("ROS_DOMAIN_ID") for e in envs.values()}
     assert len(domains) == 1, envs
     domain = int(domains.pop())
@@ -123,7 +126,7 @@ def test_run_cycle_gives_its_nodes_localhost_and_a_domain_of_its_own(tmp_path):
     assert not [n for n, pid in children.items() if alive(pid)]  # no node left behind
 
 
-def test_a_node_started_by_hand_defaults_to_localhost():
+def test_a_node_started_by_hand_defaults_to_localhost(ros_domain):
     code = ("import os\n"
             "from ibev_msgs_py.ros import run_nodes\n"
             "def bad():\n"
@@ -131,17 +134,15 @@ def test_a_node_started_by_hand_defaults_to_localhost():
             "rc = run_nodes([bad], args=['node'])\n"
             "print(rc, os.environ.get('ROS_AUTOMATIC_DISCOVERY_RANGE'))\n")
     base = {k: v for k, v in os.environ.items() if k != "ROS_AUTOMATIC_DISCOVERY_RANGE"}
-    base["ROS_DOMAIN_ID"] = "67"
-    res = subprocess.run([sys.executable, "-c", code], env=base, capture_output=True,
-                         text=True, timeout=60)
-    assert res.stdout.split() == ["2", "LOCALHOST"], res.stderr[-2000:]
-    res = subprocess.run([sys.executable, "-c", code],
-                         env=dict(base, ROS_AUTOMATIC_DISCOVERY_RANGE="SUBNET"),
-                         capture_output=True, text=True, timeout=60)
-    assert res.stdout.split() == ["2", "SUBNET"], res.stderr[-2000:]  # the caller's choice
+    base["ROS_DOMAIN_ID"] = str(ros_domain)
+    res = procs.run([sys.executable, "-c", code], 300.0, env=base)
+    assert res.stdout.split() == ["2", "LOCALHOST"], res.describe()
+    res = procs.run([sys.executable, "-c", code], 300.0,
+                    env=dict(base, ROS_AUTOMATIC_DISCOVERY_RANGE="SUBNET"))
+    assert res.stdout.split() == ["2", "SUBNET"], res.describe()  # the caller's choice
 
 
-def test_every_script_defaults_to_localhost_and_ros_tests_pick_their_domain():
+def test_every_script_defaults_to_localhost():
     for script in sorted((ROOT / "scripts").glob("*.sh")):
         text = script.read_text()
         starts_ros = bool(re.search(r"pytest|/\.venv/bin/|\$BIN/|composed", text))
@@ -151,17 +152,17 @@ def test_every_script_defaults_to_localhost_and_ros_tests_pick_their_domain():
         assert starts_ros, script.name
         assert 'ROS_AUTOMATIC_DISCOVERY_RANGE="${ROS_AUTOMATIC_DISCOVERY_RANGE:-LOCALHOST}"' \
             in text, script.name
-    assert "seq 200 232" in SCRIPT.read_text()  # run_cycle.sh: its own domain when unset
-    # test.sh runs pytest: every test that initialises rclpy names its domain id, and every
-    # test module that starts nodes (marked ros) sets ROS_DOMAIN_ID or a domain_id (never
-    # the default 0; a run_cycle.sh left without one picks its own, checked above)
-    tests = sorted(ROOT.glob("tests/*.py")) + sorted(ROOT.glob("ibev_*/test/*.py"))
-    for path in tests:
-        text = path.read_text()
-        if "rclpy.init(" in text:
-            assert "domain_id=" in text, path.name
-        if "pytest.mark.ros" in text:
-            assert "ROS_DOMAIN_ID" in text or "domain_id" in text, path.name
+
+
+def test_the_suite_never_runs_on_the_default_domain():
+    """Anything a test starts without naming a domain inherits the suite's own one, held
+    under the lock scheme of run_cycle.sh, so it cannot meet another run on this machine."""
+    import fcntl
+    domain = int(os.environ["ROS_DOMAIN_ID"])
+    assert domain != 0 and 1 <= domain < 200
+    with open(f"/tmp/ibev-domain-{domain}.lock", "w") as lock:
+        with pytest.raises(OSError):  # held by this pytest run
+            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
 
 
 # ------------------------------------------------------------------ paths

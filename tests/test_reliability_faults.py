@@ -18,7 +18,6 @@ import json
 import math
 import os
 import signal
-import subprocess
 import time
 from pathlib import Path
 from types import SimpleNamespace
@@ -26,9 +25,13 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
+from ibev_msgs_py import procs
+
 ROOT = Path(__file__).resolve().parents[1]
 SCRIPT = ROOT / "scripts" / "run_cycle.sh"
 N_STEPS = 4000  # the 40 s cycle below at 100 Hz
+#: A 40 s cycle takes 5-20 s here; deadlines for a machine five times slower.
+RUN_TIMEOUT_S = 600.0
 SAFE_WARNING = "applying the safe command (coast)"
 STATE_WARNING = "not commanding (the controller never commands without a state)"
 
@@ -133,30 +136,17 @@ class CoastRecorder:
         return [0.0 for _ in names]
 
 
-def _spin_until(ex, cond, what, timeout_s=30.0, each=None):
-    t_end = time.monotonic() + timeout_s
-    while not cond():
-        assert time.monotonic() < t_end, f"timeout waiting for {what}"
-        if each is not None:
-            each()
-        ex.spin_once(timeout_sec=0.01)
-
-
 @pytest.fixture
-def ros_context(request):
-    rclpy = pytest.importorskip("rclpy")
-    ctx = rclpy.Context()
-    rclpy.init(context=ctx, domain_id=request.param)
+def ros_nodes(ros_context):
+    """(context, list of nodes destroyed at the end)."""
     made = []
-    yield ctx, made
+    yield ros_context, made
     for n in made:
         n.destroy_node()
-    rclpy.try_shutdown(context=ctx)
 
 
 @pytest.mark.ros
-@pytest.mark.parametrize("ros_context", [120], indirect=True)
-def test_plant_watchdog_sim_safe_step_then_fault(ros_context):
+def test_plant_watchdog_sim_safe_step_then_fault(ros_nodes, spin_until):
     """sim: commands for steps 0..9, then none: step 10 is integrated with the safe command,
     its plant/energy (stamped t_11) goes out, the node ends with watchdog_fault set."""
     from geometry_msgs.msg import Vector3Stamped
@@ -167,9 +157,10 @@ def test_plant_watchdog_sim_safe_step_then_fault(ros_context):
     from ibev_plant.integrate import COAST_U_C
     from ibev_plant.node import PlantNode, PlantNodeParams
 
-    ctx, made = ros_context
+    ctx, made = ros_nodes
     core = CoastRecorder()
-    plant = PlantNode(core=core, params=PlantNodeParams(max_steps=1000, watchdog_timeout_s=0.3),
+    # 2 s: a test process descheduled under load must not trip it before step 10
+    plant = PlantNode(core=core, params=PlantNodeParams(max_steps=1000, watchdog_timeout_s=2.0),
                       context=ctx)
     import rclpy
     drv = rclpy.create_node("driver", context=ctx)
@@ -192,8 +183,8 @@ def test_plant_watchdog_sim_safe_step_then_fault(ros_context):
     ex = make_executor("single", context=ctx)
     ex.add_node(plant)
     ex.add_node(drv)
-    _spin_until(ex, plant.done.done, "the watchdog to end the plant")
-    _spin_until(ex, lambda: len(energies) >= 11, "the safe step's plant/energy")
+    spin_until(ex, plant.done.done, "the watchdog to end the plant")
+    spin_until(ex, lambda: len(energies) >= 11, "the safe step's plant/energy")
     ex.shutdown()
     assert plant.failure is None and plant.watchdog_fault is not None
     assert "after step 10" in plant.watchdog_fault and plant.watchdog_trips == 1
@@ -203,8 +194,7 @@ def test_plant_watchdog_sim_safe_step_then_fault(ros_context):
 
 
 @pytest.mark.ros
-@pytest.mark.parametrize("ros_context", [121], indirect=True)
-def test_plant_watchdog_realtime_coasts_then_recovers(ros_context):
+def test_plant_watchdog_realtime_coasts_then_recovers(ros_nodes, spin_until):
     """realtime: after the first valid command, a gap longer than the timeout makes every
     tick apply the safe command (one trip); the next valid command restores control."""
     from geometry_msgs.msg import Vector3Stamped
@@ -215,10 +205,10 @@ def test_plant_watchdog_realtime_coasts_then_recovers(ros_context):
     from ibev_plant.integrate import COAST_U_C
     from ibev_plant.node import PlantNode, PlantNodeParams
 
-    ctx, made = ros_context
+    ctx, made = ros_nodes
     core = CoastRecorder()
     plant = PlantNode(core=core, params=PlantNodeParams(time_mode="realtime", rate_hz=50.0,
-                                                        watchdog_timeout_s=0.3), context=ctx)
+                                                        watchdog_timeout_s=1.0), context=ctx)
     import rclpy
     drv = rclpy.create_node("driver", context=ctx)
     made += [plant, drv]
@@ -234,24 +224,23 @@ def test_plant_watchdog_realtime_coasts_then_recovers(ros_context):
     def send(u):
         pub.publish(convert.command_to_msg(samples[-1], u, u, 0.0))
 
-    _spin_until(ex, lambda: samples, "the plant's first sample")
+    spin_until(ex, lambda: samples, "the plant's first sample")
     assert plant.watchdog_trips == 0
     send(0.4)
-    _spin_until(ex, lambda: core.applied and core.applied[-1] == 0.4, "the command applied")
-    _spin_until(ex, lambda: plant.watchdog_tripped, "the watchdog trip")
+    spin_until(ex, lambda: core.applied and core.applied[-1] == 0.4, "the command applied")
+    spin_until(ex, lambda: plant.watchdog_tripped, "the watchdog trip")
     n_trip = len(core.applied)
-    _spin_until(ex, lambda: len(core.applied) >= n_trip + 5, "five coasting ticks")
+    spin_until(ex, lambda: len(core.applied) >= n_trip + 5, "five coasting ticks")
     assert core.applied[n_trip:n_trip + 5] == [COAST_U_C] * 5
     send(0.7)
-    _spin_until(ex, lambda: core.applied[-1] == 0.7, "control again")
+    spin_until(ex, lambda: core.applied[-1] == 0.7, "control again")
     ex.shutdown()
     assert not plant.watchdog_tripped and plant.watchdog_trips == 1
     assert plant.watchdog_fault is None and not plant.done.done()  # realtime keeps running
 
 
 @pytest.mark.ros
-@pytest.mark.parametrize("ros_context", [122], indirect=True)
-def test_controller_never_commands_without_state_and_warns_once(ros_context):
+def test_controller_never_commands_without_state_and_warns_once(ros_nodes, spin_until):
     """Realtime (references keep arriving; in sim only one can be pending, covered by the
     estimator-killed run below): one warning, no command, commands again with a state."""
     from geometry_msgs.msg import TwistStamped, Vector3Stamped
@@ -265,7 +254,7 @@ def test_controller_never_commands_without_state_and_warns_once(ros_context):
         def step(self, x_hat, r):
             return 0.1
 
-    ctx, made = ros_context
+    ctx, made = ros_nodes
     ctl = ControllerNode(core=Law(), state_names=("v_mps",), speed_to_output=8.0,
                          params=ControllerNodeParams(linear_model_path="-", state_timeout_s=0.3,
                                                      time_mode="realtime",
@@ -290,15 +279,15 @@ def test_controller_never_commands_without_state_and_warns_once(ros_context):
         pub_ref.publish(convert.speed_to_msg(k[0] * dt_ns, 5.0))
         k[0] += 1
 
-    _spin_until(ex, lambda: ctl.armed, "the controller armed")
-    _spin_until(ex, lambda: ctl.state_timeouts == 1, "the state-timeout warning", each=send_ref)
+    spin_until(ex, lambda: ctl.armed, "the controller armed")
+    spin_until(ex, lambda: ctl.state_timeouts == 1, "the state-timeout warning", each=send_ref)
     n_after = k[0] + 50
-    _spin_until(ex, lambda: k[0] >= n_after, "50 more references", each=send_ref)
+    spin_until(ex, lambda: k[0] >= n_after, "50 more references", each=send_ref)
     assert ctl.state_timeouts == 1 and ctl.state_timed_out  # one warning, however long
     assert cmds == [] and ctl.steps == 0  # no state, no command
     last = (k[0] - 1) * dt_ns
     pub_state.publish(convert.labelled_to_msg(last, ["v_mps"], np.array([1.0])))
-    _spin_until(ex, lambda: cmds, "the command once a state came")
+    spin_until(ex, lambda: cmds, "the command once a state came")
     ex.shutdown()
     assert cmds == [last] and not ctl.state_timed_out and ctl.state_timeouts == 1
 
@@ -315,16 +304,15 @@ def cycle_csv(tmp_path_factory):
 class Run:
     """One scripts/run_cycle.sh --mode processes in the background."""
 
-    def __init__(self, tmp_path, cycle, domain_id, mode="processes"):
+    def __init__(self, tmp_path, cycle, env, mode="processes"):
         self.out = tmp_path / "run"
-        env = dict(os.environ, ROS_DOMAIN_ID=str(domain_id), MPLBACKEND="Agg",
-                   ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
-        # output to a file: a pipe would tie the test to every process holding it
-        self.stdout = tmp_path / "stdout.log"
-        with open(self.stdout, "w") as f:
-            self.proc = subprocess.Popen(
-                ["bash", str(SCRIPT), "--mode", mode, "--cycle", str(cycle),
-                 "--out", str(self.out)], env=env, stdout=f, stderr=subprocess.STDOUT)
+        # output to a file (a pipe would tie the test to every process holding it), the
+        # script and its nodes in a process group of their own
+        self.child = procs.Child(["bash", SCRIPT, "--mode", mode, "--cycle", cycle,
+                                  "--out", self.out], env=env, log_dir=tmp_path, name="stdout",
+                                 merge_stderr=True, extra_logs=[self.out / "run.log"])
+        self.proc = self.child.proc
+        self.stdout = self.child.out_path
 
     def commands_in_bag(self) -> int:
         from ibev_energy import bag as bagio
@@ -334,7 +322,7 @@ class Run:
         except (OSError, ValueError):
             return 0  # not there yet
 
-    def wait_progress(self, commands=200, timeout_s=150.0) -> int:
+    def wait_progress(self, commands=200, timeout_s=RUN_TIMEOUT_S) -> int:
         """Bounded polling until the bag (flushed once a second) holds ``commands``."""
         t_end = time.monotonic() + timeout_s
         while True:
@@ -349,12 +337,8 @@ class Run:
         rows = (line.split() for line in (self.out / "pids").read_text().splitlines())
         return {name: int(pid) for name, pid in rows}
 
-    def wait(self, timeout_s=150.0) -> int:
-        try:
-            return self.proc.wait(timeout=timeout_s)
-        except subprocess.TimeoutExpired:
-            self.kill_all()
-            raise
+    def wait(self, timeout_s=RUN_TIMEOUT_S) -> int:
+        return self.child.wait(timeout_s)  # on timeout: the group is stopped, logs shown
 
     def kill_all(self):
         for pid in list(self.pids().values()) + [self.proc.pid]:
@@ -376,21 +360,16 @@ class Run:
 
 
 @pytest.fixture
-def start_run(tmp_path, cycle_csv):
+def start_run(tmp_path, cycle_csv, ros_env):
     runs = []
 
-    def start(domain_id, mode="processes"):
-        runs.append(Run(tmp_path, cycle_csv, domain_id, mode))
+    def start(mode="processes"):
+        runs.append(Run(tmp_path, cycle_csv, ros_env(), mode))
         return runs[-1]
 
     yield start
     for r in runs:  # never leave a node behind, whatever failed
-        if r.proc.poll() is None:
-            r.proc.send_signal(signal.SIGTERM)
-            try:
-                r.proc.wait(timeout=30)
-            except subprocess.TimeoutExpired:
-                pass
+        r.child.stop()
         r.kill_all()
 
 
@@ -447,7 +426,7 @@ def assert_watchdog_fault(run, rc, killed):
 
 @pytest.mark.ros
 def test_controller_killed_plant_goes_safe_run_incomplete(start_run):
-    run = start_run(123)
+    run = start_run()
     run.wait_progress()
     os.kill(run.pids()["controller"], signal.SIGKILL)
     rc = run.wait()
@@ -456,7 +435,7 @@ def test_controller_killed_plant_goes_safe_run_incomplete(start_run):
 
 @pytest.mark.ros
 def test_estimator_killed_controller_stops_plant_goes_safe(start_run):
-    run = start_run(124)
+    run = start_run()
     run.wait_progress()
     os.kill(run.pids()["estimator"], signal.SIGKILL)
     rc = run.wait()
@@ -473,7 +452,7 @@ def test_estimator_killed_controller_stops_plant_goes_safe(start_run):
 
 @pytest.mark.ros
 def test_energy_monitor_killed_others_finish_report_from_partial_bag(start_run):
-    run = start_run(125)
+    run = start_run()
     run.wait_progress()
     pid = run.pids()["energy_monitor"]
     os.kill(pid, signal.SIGKILL)
@@ -506,7 +485,7 @@ def test_energy_monitor_killed_others_finish_report_from_partial_bag(start_run):
 def test_composed_process_killed_report_from_recovered_bag(start_run):
     """--mode composed: one process; killed, the monitor in it dies too: the bag is
     recovered and the report written from it, marked incomplete."""
-    run = start_run(128, mode="composed")
+    run = start_run(mode="composed")
     run.wait_progress()
     pid = run.pids()["composed"]
     os.kill(pid, signal.SIGKILL)
@@ -523,11 +502,9 @@ def test_composed_process_killed_report_from_recovered_bag(start_run):
 
 
 @pytest.mark.ros
-@pytest.mark.parametrize("sig,status,domain_id", [(signal.SIGINT, 130, 126),
-                                                  (signal.SIGTERM, 143, 127)])
-def test_interrupting_run_cycle_stops_every_child_report_incomplete(start_run, sig, status,
-                                                                     domain_id):
-    run = start_run(domain_id)
+@pytest.mark.parametrize("sig,status", [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
+def test_interrupting_run_cycle_stops_every_child_report_incomplete(start_run, sig, status):
+    run = start_run()
     run.wait_progress()
     run.proc.send_signal(sig)
     rc = run.wait()

@@ -13,15 +13,15 @@ The whole loop (profile, plant, estimator, controller: IMK-1, Kalman, LQI, a 6 s
 second thread (on one executor its callbacks would pace the loop by themselves), and it is
 deliberately slow: its ``plant/energy`` callback sleeps ``DELAY_S`` per step (a deliberate
 load, not a wait for anything), and in the flow-control run it stalls once for ``PAUSE_S``,
-longer than the plant's command watchdog.
+longer than the plant's command watchdog. In the run without flow control it takes its
+first step only after the loop has finished (an event, not a race against the clock).
 
 * flow control on: zero missing steps, no ``lossless`` key, the energies of the offline
   runner; the plant held steps for the monitor, once for longer than its watchdog timeout,
   and the watchdog did not trip (a hold is not a command fault);
-* flow control off, the same monitor: the loop outruns it by far more than the depth, and
-  it loses steps (asserted: the loop does 600 steps in well under the monitor's 600 x
-  ``DELAY_S``); the report still reaches the end (``complete: true``) and says
-  ``lossless: false``;
+* flow control off, the monitor held until the loop is done: the loop outruns it by the
+  whole run, far more than the depth, and it loses steps; the report still reaches the end
+  (``complete: true``) and says ``lossless: false``;
 * the monitor destroyed mid-run (flow control on): the plant drops flow control once
   (``energy/ack`` has no publisher any more), logs it and finishes the cycle; nobody fails
   and the watchdog does not trip. (A SIGKILLed monitor process stays matched until its DDS
@@ -45,16 +45,20 @@ rclpy = pytest.importorskip("rclpy")
 from rclpy.task import Future  # noqa: E402
 
 from ibev_msgs_py import contract as C  # noqa: E402
+from ibev_msgs_py import procs  # noqa: E402
 from ibev_msgs_py.ros import make_executor, spin_nodes  # noqa: E402
 
 pytestmark = pytest.mark.ros
 
 ROOT = Path(__file__).resolve().parents[1]
-DOMAINS = {"flow": 30, "noflow": 31, "killed": 32}
 RATE_HZ = 100.0
 DELAY_S = 0.005  # the monitor's extra time per step (its plant/energy callback)
-PAUSE_AT, PAUSE_S = 250, 2.5  # one stall of the monitor (flow run): > the watchdog below
-WATCHDOG_S = 1.0
+# one stall of the monitor (flow run), longer than the watchdog below; the watchdog itself
+# long enough that a test thread descheduled on a loaded machine does not trip it
+PAUSE_AT, PAUSE_S = 250, 5.0
+WATCHDOG_S = 3.0
+#: Deadline of each run's loop and monitor (600 steps: 2-10 s here).
+RUN_TIMEOUT_S = 600.0
 KILL_AT = 200  # plant/energy messages taken before the monitor is destroyed (killed run)
 CYCLE = """# flow test cycle: 0 -> 30 km/h in 3 s, held to 6 s
 time_s,speed_kmh
@@ -74,8 +78,8 @@ def slow_monitor_class():
     class SlowMonitor(EnergyMonitor):
         """The energy monitor with a slow ``plant/energy`` callback (and one stall)."""
 
-        def __init__(self, *args, pause_at=None, kill_at=None, **kwargs):
-            self.pause_at, self.kill_at = pause_at, kill_at
+        def __init__(self, *args, pause_at=None, kill_at=None, after_loop=None, **kwargs):
+            self.pause_at, self.kill_at, self.after_loop = pause_at, kill_at, after_loop
             self.energy_taken = 0
             self.killed = Future()
             super().__init__(*args, **kwargs)
@@ -89,6 +93,9 @@ def slow_monitor_class():
                 if self.killed.done():
                     return
                 self.energy_taken += 1
+                if self.after_loop is not None and self.energy_taken == 1:
+                    # takes its first step once the loop has done all of its own
+                    assert self.after_loop.wait(RUN_TIMEOUT_S), "the loop did not finish"
                 time.sleep(PAUSE_S if self.energy_taken == self.pause_at else DELAY_S)
                 inner(raw)
                 if self.energy_taken == self.kill_at:
@@ -126,7 +133,11 @@ class Run:
                 "estimator": (EstimatorNode, EstimatorNodeParams),
                 "controller": (ControllerNode, ControllerNodeParams)}
         self.ctx = rclpy.Context()
-        rclpy.init(context=self.ctx, domain_id=DOMAINS.get(name, DOMAINS["flow"]))
+        self.loop_done = threading.Event()
+        if monitor_kw.pop("after_loop", False):
+            monitor_kw["after_loop"] = self.loop_done
+        domain, self.domain_lock = procs.hold_ros_domain()
+        rclpy.init(context=self.ctx, domain_id=domain)
         self.monitor = slow_monitor_class()(
             params=MonitorNodeParams(**blocks["energy_monitor"]), context=self.ctx,
             **monitor_kw)
@@ -140,7 +151,7 @@ class Run:
         ex.add_node(self.monitor)
         try:
             stop = self.monitor.killed if self.monitor.kill_at else self.monitor.done
-            ex.spin_until_future_complete(stop, timeout_sec=90.0)
+            ex.spin_until_future_complete(stop, timeout_sec=RUN_TIMEOUT_S)
         finally:
             ex.shutdown()
         if self.monitor.kill_at:
@@ -155,9 +166,10 @@ class Run:
         try:
             for node in self.nodes.values():
                 ex.add_node(node)
-            self.finished = spin_nodes(list(self.nodes.values()), ex, timeout_s=90.0)
+            self.finished = spin_nodes(list(self.nodes.values()), ex, timeout_s=RUN_TIMEOUT_S)
+            self.loop_done.set()
             self.loop_s = time.monotonic() - t0
-            thread.join(timeout=90.0)
+            thread.join(timeout=RUN_TIMEOUT_S)
             self.monitor_s = time.monotonic() - t0
             self.monitor_alive = thread.is_alive()
         finally:
@@ -167,6 +179,7 @@ class Run:
             if not self.monitor_destroyed and not self.monitor_alive:
                 self.monitor.destroy_node()
             rclpy.try_shutdown(context=self.ctx)
+            self.domain_lock.close()
         self.failures = {n: node.failure for n, node in self.nodes.items() if node.failure}
         self.report = json.loads((self.run_dir / "report.json").read_text())
         print(f"\n{self.run_dir.name}: loop {self.loop_s:.2f} s, monitor {self.monitor_s:.2f} s, "
@@ -199,7 +212,7 @@ def flow_run(base):
 
 @pytest.fixture(scope="module")
 def noflow_run(base):
-    return Run(base, "noflow", flow=False).go()
+    return Run(base, "noflow", flow=False, after_loop=True).go()
 
 
 def test_with_flow_control_the_slow_monitor_loses_nothing(flow_run, offline):
@@ -227,9 +240,9 @@ def test_without_flow_control_the_same_monitor_loses_steps(noflow_run, flow_run)
     r, rep = noflow_run, noflow_run.report
     assert r.finished and r.failures == {} and not r.monitor_alive
     assert r.plant.ack_window == 0 and r.plant.ack_holds == 0
-    # the loop ran 600 steps in far less than the monitor needs for them (600 x DELAY_S):
-    # the monitor fell more than the depth (100) behind
-    assert r.loop_s < 0.5 * r.n_steps * DELAY_S, f"the loop took {r.loop_s:.2f} s"
+    # the monitor took its first step after the loop's last: 600 steps behind, far more
+    # than the depth (100) of its readers' history
+    assert r.monitor.energy_taken < r.n_steps
     assert rep["complete"] is True  # it reached the end ...
     assert rep["missing_steps"] > 0 and rep["lossless"] is False  # ... but lost steps
     assert f"{rep['missing_steps']} (topic, step) pair(s) never received" in rep["loss"]
@@ -297,7 +310,8 @@ def test_plan_sets_the_window_only_with_the_monitor_in_sim_mode(base, tmp_path):
 def test_monitor_history_depth_by_mode(tmp_path, mode, depth, expected):
     from ibev_energy.monitor_node import EnergyMonitor, MonitorNodeParams
     ctx = rclpy.Context()
-    rclpy.init(context=ctx, domain_id=DOMAINS["flow"] + 3)
+    domain, lock = procs.hold_ros_domain()
+    rclpy.init(context=ctx, domain_id=domain)
     try:
         mon = EnergyMonitor(params=MonitorNodeParams(run_dir=str(tmp_path), time_mode=mode,
                                                      queue_depth=depth), context=ctx)
@@ -309,3 +323,4 @@ def test_monitor_history_depth_by_mode(tmp_path, mode, depth, expected):
         mon.destroy_node()
     finally:
         rclpy.try_shutdown(context=ctx)
+        lock.close()

@@ -14,16 +14,17 @@ The wall times (four together, one solo) are printed (``pytest -s``).
 """
 
 import json
-import os
-import subprocess
 import time
 from pathlib import Path
 
 import pytest
 
+from ibev_msgs_py import procs
+
 ROOT = Path(__file__).resolve().parents[1]
 SCRIPT = ROOT / "scripts" / "run_cycle.sh"
-DOMAIN_ID = 71  # task C: 60-99; all four vehicles share it on purpose
+#: Four vehicles, 20 processes on two cores: 40 s here idle, sized for a machine 5x slower.
+TIMEOUT_S = 900.0
 KEYS = ("E1_V2s", "E2_Wh", "E3_Wh", "E4_Wh", "J1", "J2", "J3")
 #: namespace -> (run_cycle.sh options, the same scenario for the offline runner)
 CARS = {
@@ -36,28 +37,14 @@ CARS = {
 SOLO = "car2"
 
 
-def env():
-    return dict(os.environ, ROS_DOMAIN_ID=str(DOMAIN_ID),
-                ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST", MPLBACKEND="Agg")
-
-
-def start(args, out: Path, ns=None):
-    cmd = ["bash", str(SCRIPT), *args, "--mode", "processes", "--out", str(out)]
+def start(args, out: Path, env, ns=None):
+    """run_cycle.sh in the background, in a process group of its own (all vehicles share
+    one domain on purpose: cross-talk would show)."""
+    cmd = ["bash", SCRIPT, *args, "--mode", "processes", "--out", out]
     if ns:
         cmd += ["--", "-r", f"__ns:=/{ns}"]
-    log = open(out.parent / f"{out.name}.stderr", "w")
-    return subprocess.Popen(cmd, env=env(), stdout=subprocess.DEVNULL, stderr=log), log
-
-
-def finish(proc, log, timeout_s):
-    try:
-        rc = proc.wait(timeout=timeout_s)
-    except subprocess.TimeoutExpired:
-        proc.terminate()  # run_cycle.sh stops its own nodes by PID on SIGTERM
-        proc.wait(timeout=30)
-        rc = "timeout"
-    log.close()
-    return rc
+    return procs.Child(cmd, env=env, log_dir=out.parent / "logs", name=out.name,
+                       extra_logs=[out / "run.log"])
 
 
 def bag_steps(bag: Path):
@@ -80,22 +67,28 @@ def bag_steps(bag: Path):
 
 @pytest.mark.slow
 @pytest.mark.ros
-def test_four_namespaced_vehicles_in_one_domain(tmp_path):
+def test_four_namespaced_vehicles_in_one_domain(tmp_path, ros_env):
     from ibev_energy.runner import Scenario, run_scenario
     from ibev_msgs_py import contract
 
+    env = ros_env()
     t0 = time.monotonic()
-    runs = {ns: start(args, tmp_path / ns, ns) for ns, (args, _) in CARS.items()}
-    rcs = {ns: finish(proc, log, 240) for ns, (proc, log) in runs.items()}
+    runs = {ns: start(args, tmp_path / ns, env, ns) for ns, (args, _) in CARS.items()}
+    t_end = time.monotonic() + TIMEOUT_S  # one deadline: the four run at once
+    try:
+        for ns, child in runs.items():
+            child.wait(max(1.0, t_end - time.monotonic()))
+    finally:
+        for child in runs.values():
+            child.stop()
     wall_four_s = time.monotonic() - t0
-    for ns, rc in rcs.items():
-        assert rc == 0, (ns, rc, (tmp_path / f"{ns}.stderr").read_text()[-3000:])
+    for ns, child in runs.items():
+        assert child.returncode == 0, (ns, child.describe())
 
     t0 = time.monotonic()
-    proc, log = start(CARS[SOLO][0], tmp_path / "solo")
-    rc = finish(proc, log, 240)
+    solo = start(CARS[SOLO][0], tmp_path / "solo", env)
+    assert solo.wait(TIMEOUT_S) == 0, solo.describe()
     wall_solo_s = time.monotonic() - t0
-    assert rc == 0, (tmp_path / "solo.stderr").read_text()[-3000:]
 
     # every loop topic carries one message per step (flat has no grade reference)
     per_step = [t.name for t in contract.loop_topics() if t.name != contract.GRADE_REFERENCE]

@@ -11,9 +11,6 @@
 
 from __future__ import annotations
 
-import os
-import signal
-import subprocess
 import sys
 import textwrap
 import time
@@ -26,23 +23,16 @@ rclpy = pytest.importorskip("rclpy")
 from rclpy._rclpy_pybind11 import RCLError  # noqa: E402
 from std_msgs.msg import Header  # noqa: E402
 
+from ibev_msgs_py import procs  # noqa: E402
 from ibev_msgs_py.ros import IbevNode, flush_publishers  # noqa: E402
 
 pytestmark = pytest.mark.ros
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _env(domain_id: int) -> dict:
-    return dict(os.environ, ROS_DOMAIN_ID=str(domain_id),
-                ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
-
-
 @pytest.fixture
-def ctx():
-    c = rclpy.Context()
-    rclpy.init(context=c, domain_id=13)
-    yield c
-    rclpy.try_shutdown(context=c)
+def ctx(ros_context):
+    return ros_context
 
 
 def test_publish_cut_short_by_shutdown_is_not_a_failure(ctx):
@@ -100,11 +90,10 @@ SIGTERM_MID_PUBLISH = textwrap.dedent("""
 """)
 
 
-def test_node_stopped_by_sigterm_mid_publish_exits_0():
-    res = subprocess.run([sys.executable, "-c", SIGTERM_MID_PUBLISH], env=_env(15),
-                         capture_output=True, text=True, timeout=90)
-    assert "context ok: False" in res.stdout, res.stderr[-3000:]
-    assert res.returncode == 0, res.stdout + res.stderr[-3000:]
+def test_node_stopped_by_sigterm_mid_publish_exits_0(ros_env):
+    res = procs.run([sys.executable, "-c", SIGTERM_MID_PUBLISH], 300.0, env=ros_env())
+    assert "context ok: False" in res.stdout, res.describe()
+    assert res.returncode == 0, res.describe()
     assert "rc 0" in res.stdout and "RCLError" not in res.stderr
 
 
@@ -129,30 +118,28 @@ def _stopped(pid: int) -> bool:
     return Path(f"/proc/{pid}/stat").read_text().split(")")[-1].split()[0] == "T"
 
 
-def test_flush_waits_once_for_a_reader_that_stopped_acknowledging(ctx):
+def test_flush_waits_once_for_a_reader_that_stopped_acknowledging(ctx, ros_env):
     topics = ["plant/joint_states", "plant/battery", "plant/motor", "plant/energy"]
     node = IbevNode("writer", context=ctx)
     pubs = [node.pub(Header, t) for t in topics]
-    reader = subprocess.Popen([sys.executable, "-c", READER, *topics], env=_env(13),
-                              stdout=subprocess.PIPE, text=True)
+    reader = procs.Child([sys.executable, "-c", READER, *topics], env=ros_env(),
+                         name="reader")
     try:
-        t_end = time.monotonic() + 60.0
-        while not all(p.get_subscription_count() >= 1 for p in pubs):
-            assert time.monotonic() < t_end and reader.poll() is None, "reader not matched"
-            time.sleep(0.05)
-        assert reader.stdout.readline().strip() == "matched"
-        while not _stopped(reader.pid):
-            assert time.monotonic() < t_end, "reader did not stop"
-            time.sleep(0.01)
+        t_end = time.monotonic() + 300.0
+        while not all(p.get_subscription_count() >= 1 for p in pubs) \
+                or "matched" not in reader.stdout or not _stopped(reader.pid):
+            assert time.monotonic() < t_end and reader.running(), \
+                "reader not matched and stopped\n" + reader.describe()
+            time.sleep(0.01)  # polling the reader's state, not waiting for an effect
         for p in pubs:
             p.publish(Header())
         t0 = time.monotonic()
-        acked = flush_publishers(node, timeout_s=1.0)
+        acked = flush_publishers(node, timeout_s=2.0)
         elapsed = time.monotonic() - t0
-        # one shared deadline: about 1 s for the four publishers (4 s before: 1 s each)
+        # one shared deadline: about 2 s for the four publishers (8 s with 2 s each); the
+        # upper bound leaves a loaded machine 3 s of slack and still tells the two apart
         assert not acked
-        assert 0.9 <= elapsed < 2.0, f"flush took {elapsed:.2f} s for {len(pubs)} publishers"
+        assert 1.9 <= elapsed < 5.0, f"flush took {elapsed:.2f} s for {len(pubs)} publishers"
     finally:
-        reader.kill()
-        reader.wait(timeout=30)
+        reader.stop(grace_s=0.0)  # SIGSTOPped: SIGTERM waits until SIGKILL
         node.destroy_node()

@@ -1,9 +1,7 @@
 """The shared node helper: parameters from dataclasses, readiness, exit codes, signals."""
 
 import math
-import os
 import signal
-import subprocess
 import sys
 import time
 from dataclasses import dataclass
@@ -17,7 +15,7 @@ from rclpy.parameter import Parameter  # noqa: E402
 
 from ibev_msgs_py.ros import (IbevNode, param, qos_profile, topic_qos,  # noqa: E402
                               validate_fields)
-from ibev_msgs_py import contract  # noqa: E402
+from ibev_msgs_py import contract, procs  # noqa: E402
 
 pytestmark = pytest.mark.ros
 BIN = Path(sys.executable).parent
@@ -35,11 +33,8 @@ class DemoParams:
 
 
 @pytest.fixture
-def ctx():
-    c = rclpy.Context()
-    rclpy.init(context=c, domain_id=145)
-    yield c
-    rclpy.try_shutdown(context=c)
+def ctx(ros_context):
+    return ros_context
 
 
 def make(ctx, **overrides):
@@ -83,41 +78,33 @@ def test_readiness_timeout_fails_loudly(ctx):
                     timeout_s=0.2)
     ex = make_executor("events", context=ctx)
     ex.add_node(node)
-    assert spin_nodes([node], ex, timeout_s=10.0)
+    assert spin_nodes([node], ex, timeout_s=120.0)
     assert "not ready after 0.2 s: waiting for a thing that never comes" in node.failure
     ex.shutdown()
     node.destroy_node()
 
 
-def _env(domain_id):
-    return dict(os.environ, ROS_DOMAIN_ID=str(domain_id),
-                ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
-
-
-@pytest.mark.parametrize("sig,domain_id", [(signal.SIGTERM, 146), (signal.SIGINT, 147)])
-def test_node_process_stops_cleanly_on_signal(sig, domain_id):
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
+def test_node_process_stops_cleanly_on_signal(sig, ros_env):
     # a profile that waits for a subscriber that never comes, until the signal
-    proc = subprocess.Popen([str(BIN / "profile"), "--ros-args", "-p", "expected_subscribers:=5",
-                             "-p", "ready_timeout_s:=120.0"], env=_env(domain_id),
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    node = procs.Child([BIN / "profile", "--ros-args", "-p", "expected_subscribers:=5",
+                        "-p", "ready_timeout_s:=600.0"], env=ros_env(PYTHONUNBUFFERED=1),
+                       name="profile", merge_stderr=True)
     try:
-        deadline = time.monotonic() + 30.0
-        line = ""
-        while "cycle flat" not in line and time.monotonic() < deadline:
-            line = proc.stdout.readline()  # the node logs its cycle once constructed
-        assert "cycle flat" in line
-        proc.send_signal(sig)
-        assert proc.wait(timeout=10.0) == 0
+        deadline = time.monotonic() + 300.0
+        while "cycle flat" not in node.stdout:  # the node logs its cycle once constructed
+            assert time.monotonic() < deadline and node.running(), node.describe()
+            time.sleep(0.01)
+        node.signal(sig)
+        assert node.wait(120.0) == 0, node.describe()
     finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
+        node.stop()
 
 
-def test_parameter_error_exits_2_with_the_message():
-    res = subprocess.run([str(BIN / "plant"), "--ros-args", "-p", "time_mode:=fast"],
-                         env=_env(148), capture_output=True, text=True, timeout=60)
-    assert res.returncode == 2
+def test_parameter_error_exits_2_with_the_message(ros_env):
+    res = procs.run([BIN / "plant", "--ros-args", "-p", "time_mode:=fast"], 300.0,
+                    env=ros_env())
+    assert res.returncode == 2, res.describe()
     assert "time_mode: 'fast' is not accepted; accepted: sim, realtime" in res.stderr
 
 
@@ -160,8 +147,5 @@ def test_exit_timer_ends_a_process_stuck_holding_the_gil(hang):
         "disarm()\n"
         "time.sleep(0.6)\n"
         "sys.exit(0)\n")
-    t0 = time.monotonic()
-    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
-                          timeout=30)
-    assert proc.returncode == (7 if hang else 0), proc.stderr
-    assert time.monotonic() - t0 < 20
+    proc = procs.run([sys.executable, "-c", script], 300.0)
+    assert proc.returncode == (7 if hang else 0), proc.describe()

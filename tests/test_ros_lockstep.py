@@ -190,7 +190,7 @@ def run_loop(domain_id, n_steps, rate_hz=100.0, noise_std=0.0, seed=0, law=PiLaw
         ex = make_executor("events", context=ctx)
         for n in nodes:
             ex.add_node(n)
-        finished = spin_nodes(nodes, ex, timeout_s=60.0)
+        finished = spin_nodes(nodes, ex, timeout_s=600.0)
         failures = [n.failure for n in nodes if n.failure]
         ex.shutdown()
         for n in nodes:
@@ -201,10 +201,10 @@ def run_loop(domain_id, n_steps, rate_hz=100.0, noise_std=0.0, seed=0, law=PiLaw
         rclpy.try_shutdown(context=ctx)
 
 
-@pytest.mark.parametrize("noise_std,domain_id", [(0.0, 140), (0.5, 141)])
-def test_lockstep_matches_offline_bit_for_bit(noise_std, domain_id):
+@pytest.mark.parametrize("noise_std", [0.0, 0.5])
+def test_lockstep_matches_offline_bit_for_bit(noise_std, ros_domain):
     n = 300
-    finished, failures, rec = run_loop(domain_id, n, noise_std=noise_std, seed=7)
+    finished, failures, rec = run_loop(ros_domain, n, noise_std=noise_std, seed=7)
     assert failures == []
     assert finished
     dt_ns = contract.dt_ns_from_rate(100.0)
@@ -222,9 +222,9 @@ def test_lockstep_matches_offline_bit_for_bit(noise_std, domain_id):
     assert e["E4_J"] > 0.0
 
 
-def test_invalid_commands_are_rejected_counted_and_the_last_valid_one_held():
+def test_invalid_commands_are_rejected_counted_and_the_last_valid_one_held(ros_domain):
     n = 200
-    finished, failures, rec = run_loop(142, n, law=FaultyLaw)
+    finished, failures, rec = run_loop(ros_domain, n, law=FaultyLaw)
     assert finished and failures == []
     assert rec.plant.rejected == 4 * (n // 40)  # NaN, inf, 3.0, -inf in every 40 steps
     dt_ns = contract.dt_ns_from_rate(100.0)

@@ -10,7 +10,6 @@ import json
 import math
 import os
 import signal
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -27,7 +26,7 @@ from ibev_energy import analyse  # noqa: E402
 from ibev_energy import bag as bagio  # noqa: E402
 from ibev_energy.monitor_node import EnergyMonitor, MonitorNodeParams, _msg_class  # noqa: E402
 from ibev_energy.monitor_synth import SynthSpec, step_messages  # noqa: E402
-from ibev_msgs_py import contract, convert  # noqa: E402
+from ibev_msgs_py import contract, convert, procs  # noqa: E402
 from ibev_msgs_py.ros import topic_qos  # noqa: E402
 
 pytestmark = pytest.mark.ros
@@ -61,7 +60,7 @@ class Harness:
         self.wait(lambda: all(p.get_subscription_count() >= 1 for p in self.pubs.values()),
                   "monitor subscriptions matched")
 
-    def wait(self, cond, what, timeout_s=20.0):
+    def wait(self, cond, what, timeout_s=300.0):
         t_end = time.monotonic() + timeout_s
         while not cond():
             if time.monotonic() > t_end:
@@ -97,10 +96,10 @@ def comparable(rep):
     return {k: v for k, v in rep.items() if k not in ("bag_reader", "bag_truncated")}
 
 
-@pytest.mark.parametrize("domain_id,namespace", [(171, "/"), (172, "/car1")])
-def test_live_report_equals_bag_analysis(tmp_path, domain_id, namespace):
+@pytest.mark.parametrize("namespace", ["/", "/car1"])
+def test_live_report_equals_bag_analysis(tmp_path, ros_domain, namespace):
     spec = SynthSpec(n_steps=120)
-    h = Harness(domain_id, tmp_path, namespace=namespace)
+    h = Harness(ros_domain, tmp_path, namespace=namespace)
     try:
         h.play(all_messages(spec))
         h.wait(lambda: h.mon.done.done(), "monitor done")
@@ -133,7 +132,7 @@ def test_live_report_equals_bag_analysis(tmp_path, domain_id, namespace):
     assert comparable(again) == rep
 
 
-def test_bad_messages_counted_live_and_in_bag(tmp_path):
+def test_bad_messages_counted_live_and_in_bag(tmp_path, ros_domain):
     spec = SynthSpec(n_steps=60)
     dt = spec.dt_ns
     msgs = []
@@ -149,7 +148,7 @@ def test_bad_messages_counted_live_and_in_bag(tmp_path):
         if topic == contract.JOINT_STATES and t == 40 * dt:
             msgs.append((topic, convert.joint_states_to_msg(41 * dt, ["motor", "tail"],
                                                             [0, 0], [1, 1], [0, 0])))
-    h = Harness(173, tmp_path, warn_quiet_s=100.0)
+    h = Harness(ros_domain, tmp_path, warn_quiet_s=100.0)
     try:
         h.play(msgs)
         h.wait(lambda: h.mon.done.done(), "monitor done")
@@ -171,9 +170,9 @@ def test_bad_messages_counted_live_and_in_bag(tmp_path):
     assert "E4_Wh" in values and "missing_steps" in values
 
 
-def test_stop_before_end_writes_incomplete_report(tmp_path):
+def test_stop_before_end_writes_incomplete_report(tmp_path, ros_domain):
     spec = SynthSpec(n_steps=100)
-    h = Harness(174, tmp_path)
+    h = Harness(ros_domain, tmp_path)
     try:
         msgs = list(all_messages(spec))
         h.play(msgs[: len(msgs) // 2])
@@ -200,25 +199,22 @@ def test_parameters_rejected(tmp_path, kwargs, match):
         MonitorNodeParams(**p)
 
 
-@pytest.mark.parametrize("sig,domain_id", [(signal.SIGINT, 175), (signal.SIGTERM, 176),
-                                           (signal.SIGKILL, 177)])
-def test_signals_on_the_console_script(tmp_path, sig, domain_id):
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM, signal.SIGKILL])
+def test_signals_on_the_console_script(tmp_path, sig, ros_domain, ros_env):
     """The real ``energy_monitor`` process: SIGINT/SIGTERM -> report complete=false, bag
     closed, exit 0; SIGKILL -> no report, bag readable up to its last flushed chunk."""
     from diagnostic_msgs.msg import DiagnosticArray
     from rclpy.executors import SingleThreadedExecutor
 
-    env = dict(os.environ, ROS_DOMAIN_ID=str(domain_id), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
     run_dir = tmp_path / "run"
     run_dir.mkdir()
-    log_path = tmp_path / "monitor.log"
-    with open(log_path, "w") as log_file:
-        proc = subprocess.Popen(
-            [str(VENV_BIN / "energy_monitor"), "--ros-args", "-p", f"run_dir:={run_dir}",
-             "-p", "flush_period_s:=0.1", "-p", "publish_period_s:=0.1", "-p", "model:=synthetic"],
-            env=env, stdout=log_file, stderr=subprocess.STDOUT)
+    proc = procs.Child(
+        [VENV_BIN / "energy_monitor", "--ros-args", "-p", f"run_dir:={run_dir}",
+         "-p", "flush_period_s:=0.1", "-p", "publish_period_s:=0.1", "-p", "model:=synthetic"],
+        env=ros_env(), log_dir=tmp_path, name="monitor", merge_stderr=True)
+    log_path = proc.out_path
     ctx = rclpy.Context()
-    rclpy.init(context=ctx, domain_id=domain_id)
+    rclpy.init(context=ctx, domain_id=ros_domain)
     node = rclpy.create_node("player", context=ctx)
     ex = SingleThreadedExecutor(context=ctx)
     ex.add_node(node)
@@ -230,10 +226,10 @@ def test_signals_on_the_console_script(tmp_path, sig, domain_id):
                              lambda m: seen.append(convert.indices_from_msg(m)[1]),
                              topic_qos(contract.ENERGY_INDICES))
 
-    def wait(cond, what, timeout_s=30.0):
+    def wait(cond, what, timeout_s=300.0):
         t_end = time.monotonic() + timeout_s
         while not cond():
-            assert proc.poll() is None, f"monitor exited early: {log_path.read_text()}"
+            assert proc.running(), f"monitor exited early: {proc.describe()}"
             assert time.monotonic() < t_end, f"timeout waiting for {what}"
             ex.spin_once(timeout_sec=0.05)
 
@@ -250,12 +246,10 @@ def test_signals_on_the_console_script(tmp_path, sig, domain_id):
         wait(lambda: seen and seen[-1]["messages_total"] >= n_msgs, "monitor took every message")
         n_seen = len(seen)
         wait(lambda: len(seen) >= n_seen + 2, "two more indices periods (bag flushed)")
-        proc.send_signal(sig)
-        rc = proc.wait(timeout=30)
+        proc.signal(sig)
+        rc = proc.wait(120.0)
     finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
+        proc.stop()
         node.destroy_node()
         ex.shutdown()
         rclpy.try_shutdown(context=ctx)

@@ -6,8 +6,6 @@ Runs the real scripts/run_cycle.sh (flat profile, ~20 s per mode), so it is slow
 """
 
 import json
-import os
-import subprocess
 import sys
 from pathlib import Path
 
@@ -16,7 +14,7 @@ import yaml
 from mcap.reader import make_reader
 from rosbags.rosbag2 import Reader
 
-from ibev_msgs_py import contract
+from ibev_msgs_py import contract, procs
 
 ROOT = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
@@ -32,24 +30,19 @@ EXACT = ("duration_s", "distance_km", "J1", "J2", "J3", "J4", "E1_V2s", "E2_Wh",
 
 @pytest.fixture(scope="module")
 def offline_flat():
-    res = subprocess.run([str(BIN / "ibev-sim"), "--model", "IMK-1", "--cycle", "flat", "--json",
-                          "--quiet"], capture_output=True, text=True, timeout=300)
-    assert res.returncode == 0, res.stderr
+    res = procs.run([BIN / "ibev-sim", "--model", "IMK-1", "--cycle", "flat", "--json",
+                     "--quiet"], 900.0)
+    assert res.returncode == 0, res.describe()
     return json.loads(res.stdout)
 
 
-@pytest.mark.parametrize("mode,domain_id", [("processes", 185), ("composed", 186)])
-def test_run_cycle_bag_counts_and_analyse_reproduces_report(tmp_path, mode, domain_id,
-                                                            offline_flat):
+@pytest.mark.parametrize("mode", ["processes", "composed"])
+def test_run_cycle_bag_counts_and_analyse_reproduces_report(tmp_path, mode, offline_flat,
+                                                            run_script, ros_env):
     out = tmp_path / "run"
-    env = dict(os.environ, ROS_DOMAIN_ID=str(domain_id), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST",
-               IBEV_RUN_TIMEOUT_S="150")
-    with open(tmp_path / "stdout.log", "w") as log:  # a file: run_cycle's watchdog may linger
-        proc = subprocess.run(["bash", str(ROOT / "scripts" / "run_cycle.sh"), "--cycle", "flat",
-                               "--mode", mode, "--out", str(out)], env=env, stdout=log,
-                              stderr=subprocess.STDOUT, timeout=200)
-    run_log = (out / "run.log").read_text() if (out / "run.log").exists() else ""
-    assert proc.returncode == 0, run_log[-3000:]
+    env = ros_env()
+    proc = run_script(["--cycle", "flat", "--mode", mode, "--out", out], env=env)
+    assert proc.returncode == 0, proc.describe()
     rep = json.loads((out / "report.json").read_text())
     assert rep["complete"] is True and rep["energy_source"] == "plant"
     steps = rep["steps"]
@@ -72,9 +65,8 @@ def test_run_cycle_bag_counts_and_analyse_reproduces_report(tmp_path, mode, doma
         assert mcounts[name] == steps, name
     assert counts["/" + contract.PROFILE_END] == 1
 
-    res = subprocess.run([str(BIN / "ibev-analyse"), str(bag), "--json"], capture_output=True,
-                         text=True, timeout=120, env=env)
-    assert res.returncode == 0, res.stderr
+    res = procs.run([BIN / "ibev-analyse", bag, "--json"], 600.0, env=env)
+    assert res.returncode == 0, res.describe()
     again = json.loads(res.stdout)
     again.pop("bag_reader")
     again.pop("bag_truncated")

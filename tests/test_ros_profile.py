@@ -30,7 +30,7 @@ class LockstepClock(IbevNode):
         self.when_ready([("clock subscriber", matched_subs(self.pub_clock, 1)),
                          ("reference publisher", matched_pubs(sub_ref, 1)),
                          ("end", lambda: self.end is not None)],
-                        lambda: self._tick(0), timeout_s=30.0)
+                        lambda: self._tick(0), timeout_s=300.0)
 
     def _on_end(self, msg):
         self.end = convert.end_from_msg(msg)
@@ -51,8 +51,8 @@ class LockstepClock(IbevNode):
         self._tick(k + 1)
 
 
-@pytest.mark.parametrize("cycle,rate_hz,domain_id", [("flat", 100.0, 150)])
-def test_profile_answers_each_step_exactly_once(cycle, rate_hz, domain_id):
+@pytest.mark.parametrize("cycle,rate_hz", [("flat", 100.0)])
+def test_profile_answers_each_step_exactly_once(cycle, rate_hz, ros_domain):
     from ibev_profiles.cycles import load_cycle
     from ibev_profiles.node import ProfileNode, ProfileParams
     from ibev_profiles.reference import Reference
@@ -60,14 +60,14 @@ def test_profile_answers_each_step_exactly_once(cycle, rate_hz, domain_id):
     dt_ns = contract.dt_ns_from_rate(rate_hz)
     ref = Reference(load_cycle(cycle), dt_ns * 1e-9)
     ctx = rclpy.Context()
-    rclpy.init(context=ctx, domain_id=domain_id)
+    rclpy.init(context=ctx, domain_id=ros_domain)
     try:
         clock = LockstepClock(dt_ns, repeat_every=97, context=ctx)
         profile = ProfileNode(params=ProfileParams(cycle=cycle, rate_hz=rate_hz), context=ctx)
         ex = make_executor("events", context=ctx)
         for n in (clock, profile):
             ex.add_node(n)
-        assert spin_nodes([clock, profile], ex, timeout_s=90.0)
+        assert spin_nodes([clock, profile], ex, timeout_s=600.0)
         assert clock.failure is None and profile.failure is None
         assert profile.ignored >= ref.n_steps // 97  # the duplicates were seen and dropped
         ex.shutdown()

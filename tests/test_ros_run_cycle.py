@@ -2,23 +2,16 @@
 repeatable, namespaced; the option interface."""
 
 import json
-import os
-import subprocess
 from pathlib import Path
 
 import pytest
+
+from ibev_msgs_py import procs
 
 ROOT = Path(__file__).resolve().parents[1]
 SCRIPT = ROOT / "scripts" / "run_cycle.sh"
 ENERGY_KEYS = ("E1_V2s", "E2_Wh", "E3_Wh", "E4_Wh", "E4_traction_Wh", "E4_regen_Wh", "J1",
                "J2", "J3")
-
-
-def run(args, domain_id, timeout=240):
-    env = dict(os.environ, ROS_DOMAIN_ID=str(domain_id),
-               ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST", MPLBACKEND="Agg")
-    return subprocess.run(["bash", str(SCRIPT), *args], env=env, capture_output=True,
-                          text=True, timeout=timeout)
 
 
 @pytest.fixture(scope="module")
@@ -34,28 +27,26 @@ def assert_energies_match(rep, ref, rel=1e-6):
 
 
 def test_help_and_bad_options_fail_with_the_accepted_list():
-    h = subprocess.run(["bash", str(SCRIPT), "--help"], capture_output=True, text=True)
+    h = procs.run(["bash", SCRIPT, "--help"], 120.0)
     assert h.returncode == 0
     for opt in ("--model", "--cycle", "--estimator", "--mode", "--rate-hz", "--noise",
                 "--seed", "--out"):
         assert opt in h.stdout
-    bad = subprocess.run(["bash", str(SCRIPT), "--mode", "threads"], capture_output=True,
-                         text=True)
+    bad = procs.run(["bash", SCRIPT, "--mode", "threads"], 120.0)
     assert bad.returncode == 2 and "accepted: processes composed" in bad.stderr
-    unknown = subprocess.run(["bash", str(SCRIPT), "--colour"], capture_output=True,
-                             text=True)
+    unknown = procs.run(["bash", SCRIPT, "--colour"], 120.0)
     assert unknown.returncode == 2 and "--estimator" in unknown.stderr
-    seed = subprocess.run(["bash", str(SCRIPT), "--seed", "-3"], capture_output=True,
-                          text=True)
+    seed = procs.run(["bash", SCRIPT, "--seed", "-3"], 120.0)
     assert seed.returncode == 2 and "integer >= 0" in seed.stderr
 
 
 @pytest.mark.ros
-@pytest.mark.parametrize("mode,domain_id", [("composed", 160), ("processes", 161)])
-def test_flat_cycle_matches_ibev_sim(mode, domain_id, tmp_path, offline_flat):
+@pytest.mark.slow
+@pytest.mark.parametrize("mode", ["composed", "processes"])
+def test_flat_cycle_matches_ibev_sim(mode, tmp_path, offline_flat, run_script):
     out = tmp_path / mode
-    res = run(["--mode", mode, "--out", str(out)], domain_id)
-    assert res.returncode == 0, res.stderr[-3000:]
+    res = run_script(["--mode", mode, "--out", out])
+    assert res.returncode == 0, res.describe()
     rep = json.loads((out / "report.json").read_text())
     assert rep["complete"] is True
     assert rep["steps"] == offline_flat["steps"] == 1500
@@ -67,13 +58,14 @@ def test_flat_cycle_matches_ibev_sim(mode, domain_id, tmp_path, offline_flat):
 
 
 @pytest.mark.ros
-def test_two_composed_runs_are_identical_and_namespace_works(tmp_path):
+@pytest.mark.slow
+def test_two_composed_runs_are_identical_and_namespace_works(tmp_path, run_script):
     a, b = tmp_path / "a", tmp_path / "b"
-    ra = run(["--mode", "composed", "--estimator", "none", "--out", str(a)], 162)
-    rb = run(["--mode", "composed", "--estimator", "none", "--out", str(b), "--",
-              "-r", "__ns:=/car1"], 163)
-    assert ra.returncode == 0, ra.stderr[-3000:]
-    assert rb.returncode == 0, rb.stderr[-3000:]
+    ra = run_script(["--mode", "composed", "--estimator", "none", "--out", a])
+    rb = run_script(["--mode", "composed", "--estimator", "none", "--out", b, "--",
+                     "-r", "__ns:=/car1"])
+    assert ra.returncode == 0, ra.describe()
+    assert rb.returncode == 0, rb.describe()
     rep_a = json.loads((a / "report.json").read_text())
     rep_b = json.loads((b / "report.json").read_text())
     for key in ENERGY_KEYS:

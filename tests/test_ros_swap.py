@@ -47,7 +47,7 @@ class FirstOrderDriver(IbevNode):
         checks = [("a command publisher", matched_pubs(cmd, 1)),
                   ("sample subscribers", matched_subs(self.pubs[contract.JOINT_STATES],
                                                       expected_sample_subscribers))]
-        self.when_ready(checks, self._start, timeout_s=60.0)
+        self.when_ready(checks, self._start, timeout_s=300.0)
 
     def _on_command(self, msg):
         u = convert.command_from_msg(msg).u_c
@@ -87,7 +87,7 @@ class FirstOrderDriver(IbevNode):
         p[contract.VEHICLE_SPEED].publish(convert.speed_to_msg(stamp, self.v_mps))
 
 
-def test_driver_swap_realtime(tmp_path):
+def test_driver_swap_realtime(tmp_path, ros_context):
     from ibev_controller.node import ControllerNode, ControllerNodeParams
     from ibev_energy.monitor_node import EnergyMonitor, MonitorNodeParams
     from ibev_estimator.node import EstimatorNode, EstimatorNodeParams
@@ -105,34 +105,30 @@ def test_driver_swap_realtime(tmp_path):
     run_dir = tmp_path / "run"
     run_dir.mkdir()
     rt = {"rate_hz": RATE_HZ, "time_mode": "realtime"}
-    ctx = rclpy.Context()
-    rclpy.init(context=ctx, domain_id=155)
+    ctx = ros_context
     kw = {"context": ctx}
-    try:
-        nodes = [
-            EnergyMonitor(params=MonitorNodeParams(run_dir=str(run_dir), cycle="hill_start",
-                                                   **rt), **kw),
-            ProfileNode(params=ProfileParams(cycle=str(cycle), expected_subscribers=2,
-                                             expected_end_subscribers=4, **rt), **kw),
-            ControllerNode(params=ControllerNodeParams(
-                linear_model_path=str(model), q_diag="1.0,100.0", r=1.0,
-                expected_subscribers=3, **rt), **kw),
-            EstimatorNode(params=EstimatorNodeParams(
-                linear_model_path=str(model), x0_source="zeros", expected_subscribers=2,
-                **rt), **kw),
-        ]
-        driver = FirstOrderDriver(expected_sample_subscribers=3, **kw)
-        nodes.append(driver)
-        ex = make_executor("events", context=ctx)
-        for n in nodes:
-            ex.add_node(n)
-        assert spin_nodes(nodes, ex, timeout_s=60.0)
-        assert [n.failure for n in nodes if n.failure] == []
-        ex.shutdown()
-        for n in nodes:
-            n.destroy_node()
-    finally:
-        rclpy.try_shutdown(context=ctx)
+    nodes = [
+        EnergyMonitor(params=MonitorNodeParams(run_dir=str(run_dir), cycle="hill_start",
+                                               **rt), **kw),
+        ProfileNode(params=ProfileParams(cycle=str(cycle), expected_subscribers=2,
+                                         expected_end_subscribers=4, **rt), **kw),
+        ControllerNode(params=ControllerNodeParams(
+            linear_model_path=str(model), q_diag="1.0,100.0", r=1.0,
+            expected_subscribers=3, **rt), **kw),
+        EstimatorNode(params=EstimatorNodeParams(
+            linear_model_path=str(model), x0_source="zeros", expected_subscribers=2,
+            **rt), **kw),
+    ]
+    driver = FirstOrderDriver(expected_sample_subscribers=3, **kw)
+    nodes.append(driver)
+    ex = make_executor("events", context=ctx)
+    for n in nodes:
+        ex.add_node(n)
+    assert spin_nodes(nodes, ex, timeout_s=600.0)
+    assert [n.failure for n in nodes if n.failure] == []
+    ex.shutdown()
+    for n in nodes:
+        n.destroy_node()
     n_steps = 150  # 3 s at 50 Hz
     assert driver.commands >= n_steps - 1
     rep = json.loads((run_dir / "report.json").read_text())

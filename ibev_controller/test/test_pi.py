@@ -75,13 +75,19 @@ def test_fast_tuning_matches_the_search_and_the_lqi_rise_time(name):
     linearize = pytest.importorskip("ibev_plant.linearize").linearize
     lin = linearize(name)
     d = design_lqi(lin, dt_s=0.01, model=name)
-    t0 = time.perf_counter()
-    g = tune_pi(d, lin.A, lin.B)
-    took_s = time.perf_counter() - t0
+    took_s = []
+    for _ in range(3):  # the fastest of three: one scheduler pause does not count
+        t0 = time.perf_counter()
+        g = tune_pi(d, lin.A, lin.B)
+        took_s.append(time.perf_counter() - t0)
     assert g.rise_time_s == pytest.approx(g.target_rise_time_s, abs=0.011)
     assert g.overshoot_pct < 1.0
-    assert took_s < 0.5          # the search took 0.1-2 s on these models (measured)
+    t0 = time.perf_counter()
     ref = tune_pi_grid(d, lin.A, lin.B)
+    ref_took_s = time.perf_counter() - t0
+    # side by side in one run, so a loaded machine slows both: the fast tuning took
+    # 1/7 to 1/36 of the grid search's time on these models (measured)
+    assert min(took_s) < ref_took_s / 2.0
     assert ref.target_rise_time_s == g.target_rise_time_s
     if name[2] == "K":   # speed: the search lands on nearly the same T_i (torque: another
         assert g.kp == pytest.approx(ref.kp, rel=0.2)   # T_i with the same rise time)

@@ -1,6 +1,6 @@
 """The energy monitor node with and without the one-pass decoder: the same report.
 
-A live ``EnergyMonitor`` (own context, domain ids 36/37, LOCALHOST) takes the synthetic
+A live ``EnergyMonitor`` (own context and ROS domain, LOCALHOST) takes the synthetic
 run with bad messages mixed in (NaN, range, unknown joint, duplicate, off-grid) and one
 big-endian ``plant/state`` published as raw bytes, once with ``fast_decode`` true and once
 false (every message through rosbags + ``validate.decode``). Both reports must be equal
@@ -23,7 +23,7 @@ from rclpy.serialization import serialize_message  # noqa: E402
 from ibev_energy import bag as bagio  # noqa: E402
 from ibev_energy.monitor_node import EnergyMonitor, MonitorNodeParams, _msg_class  # noqa: E402
 from ibev_energy.monitor_synth import SynthSpec, step_messages  # noqa: E402
-from ibev_msgs_py import contract, convert  # noqa: E402
+from ibev_msgs_py import contract, convert, procs  # noqa: E402
 from ibev_msgs_py.ros import topic_qos  # noqa: E402
 
 pytestmark = pytest.mark.ros
@@ -57,9 +57,10 @@ def messages(spec):
                 yield topic, msg  # duplicate
 
 
-def run_monitor(domain_id, run_dir, fast, spec):
+def run_monitor(run_dir, fast, spec):
     ctx = rclpy.Context()
-    rclpy.init(context=ctx, domain_id=domain_id)
+    domain, lock = procs.hold_ros_domain()
+    rclpy.init(context=ctx, domain_id=domain)
     from rclpy.executors import SingleThreadedExecutor
 
     ex = SingleThreadedExecutor(context=ctx)
@@ -72,7 +73,7 @@ def run_monitor(domain_id, run_dir, fast, spec):
     ex.add_node(mon)
     ex.add_node(player)
 
-    def wait(cond, what, timeout_s=20.0):
+    def wait(cond, what, timeout_s=300.0):
         t_end = time.monotonic() + timeout_s
         while not cond():
             if time.monotonic() > t_end:
@@ -98,6 +99,7 @@ def run_monitor(domain_id, run_dir, fast, spec):
             n.destroy_node()
         ex.shutdown()
         rclpy.try_shutdown(context=ctx)
+        lock.close()
     rep = json.loads((run_dir / "report.json").read_text())
     rows = [(t, bytes(raw)) for t, _, _, raw in bagio.iter_messages(run_dir / "bag")
             if bagio.contract_name(t) in contract.TOPICS_BY_NAME
@@ -109,8 +111,8 @@ def test_fast_decode_gives_the_reference_report_and_bag(tmp_path):
     spec = SynthSpec(n_steps=40)
     (tmp_path / "fast").mkdir()
     (tmp_path / "ref").mkdir()
-    fast = run_monitor(36, tmp_path / "fast", True, spec)
-    ref = run_monitor(37, tmp_path / "ref", False, spec)
+    fast = run_monitor(tmp_path / "fast", True, spec)
+    ref = run_monitor(tmp_path / "ref", False, spec)
     assert ref[1] is None
     reps = [{k: v for k, v in r[0].items() if k != "wall_s"} for r in (fast, ref)]
     assert json.dumps(reps[0], sort_keys=True) == json.dumps(reps[1], sort_keys=True)

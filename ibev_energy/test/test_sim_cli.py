@@ -2,11 +2,12 @@
 
 import csv
 import json
-import subprocess
 import sys
 
 import numpy as np
 import pytest
+
+from ibev_msgs_py import procs
 
 from ibev_energy import sim_cli
 from ibev_energy.runner import REPORT_KEYS
@@ -124,9 +125,8 @@ def test_sweep_writes_jsonl_and_csv(tmp_path, capsys):
 
 
 def test_entry_point_help():
-    res = subprocess.run([sys.executable, "-m", "ibev_energy.sim_cli", "--help"],
-                         capture_output=True, text=True, timeout=60)
-    assert res.returncode == 0
+    res = procs.run([sys.executable, "-m", "ibev_energy.sim_cli", "--help"], 600.0)
+    assert res.returncode == 0, res.describe()
     assert "--design-model" in res.stdout and "--sweep" in res.stdout
 
 
@@ -134,9 +134,8 @@ def test_without_numba_the_reference_engine_runs_and_agrees(capsys):
     import os
     env = dict(os.environ, IBEV_NO_NUMBA="1")
     argv = ["--model", "IMK-1", "--cycle", "flat", "--json", "--quiet"]
-    res = subprocess.run([sys.executable, "-m", "ibev_energy.sim_cli"] + argv, env=env,
-                         capture_output=True, text=True, timeout=120)
-    assert res.returncode == 0, res.stderr
+    res = procs.run([sys.executable, "-m", "ibev_energy.sim_cli"] + argv, 600.0, env=env)
+    assert res.returncode == 0, res.describe()
     slow = json.loads(res.stdout)
     fast = _run_json(capsys, argv)
     assert slow["engine"] == "reference" and fast["engine"] == "fast"

@@ -6,6 +6,8 @@ import sys
 import numpy as np
 import pytest
 
+from ibev_msgs_py import procs
+
 from ibev_msgs_py import contract, convert
 
 
@@ -131,10 +133,10 @@ def test_indices_round_trip():
 
 
 def test_convert_does_not_import_rclpy():
-    import subprocess
     code = ("import sys, ibev_msgs_py.convert; "
             "sys.exit(1 if 'rclpy' in sys.modules else 0)")
-    assert subprocess.run([sys.executable, "-c", code]).returncode == 0
+    res = procs.run([sys.executable, "-c", code], 600.0)
+    assert res.returncode == 0, res.describe()
 
 
 def _builders(rng):

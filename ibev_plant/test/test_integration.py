@@ -2,12 +2,13 @@
 
 import json
 import os
-import subprocess
 import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
+
+from ibev_msgs_py import procs
 
 from ibev_plant import kernels as K
 from ibev_plant.integrate import Plant, n_substeps
@@ -77,8 +78,8 @@ def test_pure_python_fallback_gives_the_same_numbers():
         "print(json.dumps(out))\n"
     )
     env = dict(os.environ, IBEV_NO_NUMBA="1")
-    res = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
-                         timeout=120, check=True)
+    res = procs.run([sys.executable, "-c", code], 600.0, env=env)
+    assert res.returncode == 0, res.describe()
     py = json.loads(res.stdout)
     assert py["numba"] is False
     for name in ("SMK-2", "IMK-1", "IMK-4"):

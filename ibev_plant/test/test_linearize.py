@@ -6,6 +6,8 @@ import math
 import numpy as np
 import pytest
 
+from ibev_msgs_py import procs
+
 from ibev_plant import kernels as K
 from ibev_plant.cli import main
 from ibev_plant.linearize import linearize, paper_matrices
@@ -163,13 +165,12 @@ def test_paper_matrices_for_every_name(name):
 
 def test_console_script_prints_the_printed_smk1_matrix():
     import shutil
-    import subprocess
     import sys
     from pathlib import Path
 
     exe = shutil.which("ibev-linearize") or str(Path(sys.executable).parent / "ibev-linearize")
-    res = subprocess.run([exe, "--model", "SMK-1", "--source", "paper", "--json"],
-                         capture_output=True, text=True, timeout=120, check=True)
+    res = procs.run([exe, "--model", "SMK-1", "--source", "paper", "--json"], 600.0)
+    assert res.returncode == 0, res.describe()
     assert json.loads(res.stdout)["A"] == [[-19.82, 8.34], [-3.76, -3.65]]
 
 

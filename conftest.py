@@ -1,0 +1,74 @@
+"""Suite-wide guards for every package's tests.
+
+* Every process a test starts inherits ``IBEV_TEST_SESSION`` (a token of this pytest run).
+  After each test, any live process still carrying the token is a survivor: the test gets
+  a teardown error naming it, and the survivor is killed so the next test starts clean.
+* The run holds a ROS domain of its own (``ROS_DOMAIN_ID`` of this process, locked as
+  ``run_cycle.sh`` locks its ids), so nothing a test starts uses domain 0 or meets another
+  pytest run or ``run_cycle.sh`` on this machine.
+* When a test fails, the exit status and log tail of every child it started through
+  :mod:`ibev_msgs_py.procs` is added to its report.
+"""
+
+import os
+import signal
+import time
+import uuid
+
+import pytest
+
+from ibev_msgs_py import procs
+
+SESSION_KEY = "IBEV_TEST_SESSION"
+#: How long a test's children get to finish their own teardown before they count as
+#: survivors (a node process bounds its DDS teardown to 15 s).
+SURVIVOR_GRACE_S = 30.0
+
+
+_session_domain = []
+
+
+def pytest_configure(config):
+    os.environ.setdefault(SESSION_KEY, uuid.uuid4().hex)
+    # whatever a test starts without naming a domain gets this run's own, never 0
+    domain, lock = procs.hold_ros_domain()
+    _session_domain.append(lock)
+    os.environ["ROS_DOMAIN_ID"] = str(domain)
+    os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+
+
+def _survivors():
+    return procs.processes_with_env(SESSION_KEY, os.environ[SESSION_KEY])
+
+
+@pytest.fixture(autouse=True)
+def no_survivors():
+    """Fail a test that leaves a process of its own running (and kill that process)."""
+    procs.forget()
+    yield
+    left = _survivors()
+    t_end = time.monotonic() + SURVIVOR_GRACE_S
+    while left and time.monotonic() < t_end:
+        time.sleep(0.1)
+        left = _survivors()
+    if not left:
+        return
+    for pid in left:
+        try:
+            os.kill(pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+    pytest.fail(f"{len(left)} process(es) outlived the test by {SURVIVOR_GRACE_S:g} s "
+                f"(killed now): " + "; ".join(f"{pid}: {cmd}" for pid, cmd in left.items()),
+                pytrace=False)
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_makereport(item, call):
+    outcome = yield
+    report = outcome.get_result()
+    if report.failed and report.when in ("call", "teardown"):
+        children = procs.started()
+        if children:
+            report.sections.append(("children started by this test",
+                                    "\n".join(c.describe() for c in children)))
