@@ -162,8 +162,10 @@ ROS_ARGS=(--ros-args --params-file "$OUT/params.yaml" "${ROS_EXTRA[@]}")
 # * any other child exits non-zero or is killed (the plant's watchdog exit 3 included): the
 #   survivors get IBEV_FAULT_GRACE_S (default: the plant's watchdog_timeout_s + 3 s) to go
 #   safe and exit; the grace ends early once the plant, the time master, is gone (nothing
-#   can advance without it); then every remaining child gets SIGTERM (the monitor writes
-#   report.json: complete false, last_step), SIGKILL after IBEV_STOP_TIMEOUT_S (10 s);
+#   can advance without it; the monitor, which then ends by itself once it has taken what
+#   the plant flushed, gets up to IBEV_STOP_TIMEOUT_S for that); then every remaining child
+#   gets SIGTERM (a monitor still running writes report.json: complete false, last_step),
+#   SIGKILL after IBEV_STOP_TIMEOUT_S (10 s);
 # * SIGINT/SIGTERM to this script: SIGTERM to every child, the same bounded wait, then
 #   report.json says complete: false, interrupted: true, last_step, steps_planned and
 #   progress_frac; exit 130 (INT) or 143 (TERM).
@@ -260,6 +262,23 @@ stop_all() {  # SIGTERM every running child, bounded wait, then SIGKILL; reap th
     fi
   done
 }
+settle_monitor() {  # the monitor ends by itself once the plant's writers are gone, after
+  # taking what the plant flushed last (a SIGTERM now would drop it): wait for that, bounded
+  local i rc n
+  n=$(awk -v s="$STOP_TIMEOUT_S" 'BEGIN{print int(s * 10 + 0.5)}')
+  for i in "${!PIDS[@]}"; do
+    [ "${NAMES[$i]}" = energy_monitor ] && [ -z "${RCS[$i]}" ] || continue
+    for _ in $(seq "$n"); do
+      kill -0 "${PIDS[$i]}" 2>/dev/null || break
+      [ "$(awk '{print $3}' "/proc/${PIDS[$i]}/stat" 2>/dev/null)" = Z ] && break
+      sleep 0.1
+    done
+    if ! kill -0 "${PIDS[$i]}" 2>/dev/null || [ "$(awk '{print $3}' "/proc/${PIDS[$i]}/stat" 2>/dev/null)" = Z ]; then
+      set +e; wait "${PIDS[$i]}"; rc=$?; set -e
+      reap "$i" "$rc"
+    fi
+  done
+}
 stop_timer() {  # pid of a "( sleep; kill )" timer subshell
   [ -n "$1" ] || return 0
   pkill -TERM -P "$1" 2>/dev/null || true   # its sleep, by parent pid
@@ -291,6 +310,7 @@ while :; do
   [ -z "$INTERRUPTED" ] && [ "$TIMED_OUT" = 0 ] && [ "$GRACE_OVER" = 0 ] || break
   if [ -n "$GRACE_TIMER" ] && ! running_named plant; then
     say "the plant (time master) is gone: nothing can advance; stopping the other nodes"
+    settle_monitor
     break
   fi
   done_pid=""

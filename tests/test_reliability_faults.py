@@ -5,8 +5,9 @@
 * the plant watchdog in-process: sim (safe step, then the run ends as a fault) and realtime
   (keeps coasting, back under control when commands return); the controller never commands
   without a state and warns once;
-* scripts/run_cycle.sh --mode processes on a 40 s cycle, a node SIGKILLed once the bag
-  proves the run has progressed: the controller, the estimator, the energy monitor; and
+* scripts/run_cycle.sh --mode processes on a 40 s cycle, a node SIGKILLed once the monitor's
+  live indices prove the run has progressed and the monitor is frozen (SIGSTOP: the plant
+  then holds within its ack window, so the run cannot end before the test has acted): the controller, the estimator, the energy monitor; and
   SIGINT / SIGTERM to run_cycle.sh itself. Each: exit status, the one watchdog warning,
   report.json (complete false, faults / interrupted, last_step < planned), the bag opens
   with rosbags and its counts match last_step, no child left alive.
@@ -30,6 +31,7 @@ from ibev_msgs_py import procs
 ROOT = Path(__file__).resolve().parents[1]
 SCRIPT = ROOT / "scripts" / "run_cycle.sh"
 N_STEPS = 4000  # the 40 s cycle below at 100 Hz
+N_STEPS_LONG = 60000  # the 600 s one
 #: A 40 s cycle takes 5-20 s here; deadlines for a machine five times slower.
 RUN_TIMEOUT_S = 600.0
 SAFE_WARNING = "applying the safe command (coast)"
@@ -301,6 +303,16 @@ def cycle_csv(tmp_path_factory):
     return path
 
 
+@pytest.fixture(scope="module")
+def long_cycle_csv(tmp_path_factory):
+    """For a run that cannot be held by freezing its monitor (composed: one process), a
+    cycle of N_STEPS_LONG steps: minutes of work, killed after a few seconds."""
+    path = tmp_path_factory.mktemp("cycle") / "fault600.csv"
+    path.write_text("# fault tests: ramp to 50 km/h in 10 s, hold to 600 s\n"
+                    "time_s,speed_kmh\n0,0\n10,50\n600,50\n")
+    return path
+
+
 class Run:
     """One scripts/run_cycle.sh --mode processes in the background."""
 
@@ -313,25 +325,46 @@ class Run:
                                  merge_stderr=True, extra_logs=[self.out / "run.log"])
         self.proc = self.child.proc
         self.stdout = self.child.out_path
+        self.domain = int(env["ROS_DOMAIN_ID"])
 
-    def commands_in_bag(self) -> int:
-        from ibev_energy import bag as bagio
+    def wait_progress(self, steps=200, timeout_s=RUN_TIMEOUT_S) -> int:
+        """Wait until the monitor's live ``energy/indices`` count ``steps`` steps (read on
+        the run's own domain; a partly written bag is no progress signal)."""
+        import rclpy
+        from diagnostic_msgs.msg import DiagnosticArray
+        from rclpy.executors import SingleThreadedExecutor
+
+        from ibev_msgs_py import contract, convert
+        from ibev_msgs_py.ros import topic_qos
+        ctx = rclpy.Context()
+        rclpy.init(context=ctx, domain_id=self.domain)
+        node = rclpy.create_node("progress", context=ctx)
         try:
-            return sum(1 for topic, *_ in bagio.iter_messages(self.out / "bag")
-                       if topic == "/control/command")
-        except (OSError, ValueError):
-            return 0  # not there yet
+            seen = []
+            node.create_subscription(DiagnosticArray, contract.ENERGY_INDICES,
+                                     lambda m: seen.append(convert.indices_from_msg(m)[1]),
+                                     topic_qos(contract.ENERGY_INDICES))
+            ex = SingleThreadedExecutor(context=ctx)
+            ex.add_node(node)
+            t_end = time.monotonic() + timeout_s
+            while not (seen and int(seen[-1]["steps"]) >= steps):
+                assert self.proc.poll() is None, self.child.describe()
+                assert time.monotonic() < t_end, f"no progress: {seen[-1:]}"
+                ex.spin_once(timeout_sec=0.05)
+            ex.shutdown()
+            return int(seen[-1]["steps"])
+        finally:
+            node.destroy_node()
+            rclpy.try_shutdown(context=ctx)
 
-    def wait_progress(self, commands=200, timeout_s=RUN_TIMEOUT_S) -> int:
-        """Bounded polling until the bag (flushed once a second) holds ``commands``."""
-        t_end = time.monotonic() + timeout_s
-        while True:
-            assert self.proc.poll() is None, self.stdout.read_text()[-3000:]
-            n = self.commands_in_bag()
-            if n >= commands:
-                return n
-            assert time.monotonic() < t_end, f"no progress: {n} commands in the bag"
-            time.sleep(0.2)
+    def freeze_monitor(self):
+        """SIGSTOP the energy monitor: the plant runs at most its ack window (50 steps)
+        further, then holds, so the run cannot reach its end before the test has acted
+        (a hold is not a command fault: the plant's watchdog does not run meanwhile)."""
+        os.kill(self.pids()["energy_monitor"], signal.SIGSTOP)
+
+    def thaw_monitor(self):
+        os.kill(self.pids()["energy_monitor"], signal.SIGCONT)
 
     def pids(self):
         rows = (line.split() for line in (self.out / "pids").read_text().splitlines())
@@ -363,8 +396,8 @@ class Run:
 def start_run(tmp_path, cycle_csv, ros_env):
     runs = []
 
-    def start(mode="processes"):
-        runs.append(Run(tmp_path, cycle_csv, ros_env(), mode))
+    def start(mode="processes", cycle=cycle_csv):
+        runs.append(Run(tmp_path, cycle, ros_env(), mode))
         return runs[-1]
 
     yield start
@@ -408,7 +441,8 @@ def assert_watchdog_fault(run, rc, killed):
     assert "stopped after step" in log and "end after step" not in log
     rep = run.report()
     assert rep["complete"] is False and rep["interrupted"] is False
-    assert rep["stopped"] == "signal"  # the monitor wrote it on SIGTERM
+    # the monitor took the safe step's plant/energy, then ended by itself
+    assert rep["stopped"] == "time master gone"
     faults = {f["node"]: f for f in rep["faults"]}
     assert faults[killed]["signal"] == "SIGKILL" and faults[killed]["exit_status"] == 137
     assert faults[killed]["pid"] == run.pids()[killed]
@@ -428,7 +462,9 @@ def assert_watchdog_fault(run, rc, killed):
 def test_controller_killed_plant_goes_safe_run_incomplete(start_run):
     run = start_run()
     run.wait_progress()
+    run.freeze_monitor()
     os.kill(run.pids()["controller"], signal.SIGKILL)
+    run.thaw_monitor()
     rc = run.wait()
     assert_watchdog_fault(run, rc, "controller")
 
@@ -437,7 +473,9 @@ def test_controller_killed_plant_goes_safe_run_incomplete(start_run):
 def test_estimator_killed_controller_stops_plant_goes_safe(start_run):
     run = start_run()
     run.wait_progress()
+    run.freeze_monitor()
     os.kill(run.pids()["estimator"], signal.SIGKILL)
+    run.thaw_monitor()
     rc = run.wait()
     rep = assert_watchdog_fault(run, rc, "estimator")
     log = run.log()
@@ -482,10 +520,10 @@ def test_energy_monitor_killed_others_finish_report_from_partial_bag(start_run):
 
 
 @pytest.mark.ros
-def test_composed_process_killed_report_from_recovered_bag(start_run):
+def test_composed_process_killed_report_from_recovered_bag(start_run, long_cycle_csv):
     """--mode composed: one process; killed, the monitor in it dies too: the bag is
     recovered and the report written from it, marked incomplete."""
-    run = start_run(mode="composed")
+    run = start_run(mode="composed", cycle=long_cycle_csv)
     run.wait_progress()
     pid = run.pids()["composed"]
     os.kill(pid, signal.SIGKILL)
@@ -497,7 +535,7 @@ def test_composed_process_killed_report_from_recovered_bag(start_run):
         ("composed", pid, "SIGKILL")]
     counts = bag_counts(run.out)
     assert counts["/control/command"] == rep["steps"] == rep["last_step"] + 1
-    assert 0 < rep["last_step"] < N_STEPS - 1
+    assert 0 < rep["last_step"] < N_STEPS_LONG - 1
     assert_stopped_cleanly(run)
 
 
@@ -506,7 +544,9 @@ def test_composed_process_killed_report_from_recovered_bag(start_run):
 def test_interrupting_run_cycle_stops_every_child_report_incomplete(start_run, sig, status):
     run = start_run()
     run.wait_progress()
+    run.freeze_monitor()
     run.proc.send_signal(sig)
+    run.thaw_monitor()  # it takes the SIGTERM run_cycle.sh sends
     rc = run.wait()
     assert rc == status, run.stdout.read_text()[-3000:]
     log = run.log()

@@ -41,6 +41,10 @@ and ``reference/end`` go that reference way (all of them with ``fast_decode`` fa
   reproduces it from the bag, a lossy one too (the fields come from the core).
 * SIGINT / SIGTERM (or a node failure): ``destroy_node`` writes ``report.json`` with
   ``complete: false``, ``last_step`` and ``stopped``, and closes the bag.
+* The time master gone: once every plant sample topic (``clock``, ``plant/*``) that had a
+  writer has none (the plant or driver ended before the end of the cycle), the monitor
+  takes what its readers still hold and then stops by itself (``stopped: "time master
+  gone"``): a SIGTERM right after the plant's exit would drop what it flushed last.
 * It writes nothing outside ``run_dir``: ``bag_name`` and ``report_name`` must be plain
   names, and the bag must not exist yet.
 """
@@ -71,6 +75,8 @@ from ibev_msgs_py.ros import (IbevNode, TIME_MODES, param, qos_profile, run_node
 #: of lag at 100 Hz before a sample is dropped. Measured RSS of a monitor node: see
 #: docs/ros_runtime.md.
 REALTIME_QUEUE_DEPTH = 1000
+#: Period of the check for the time master's writers (s, steady clock).
+TIME_MASTER_CHECK_S = 0.25
 
 INDEX_KEYS = ("J1", "J2", "J3", "J4", "E1_V2s", "E2_Wh", "E3_Wh", "E4_Wh", "E4_traction_Wh",
               "E4_regen_Wh", "friction_brake_Wh", "distance_km", "soc_end", "steps",
@@ -218,6 +224,14 @@ class EnergyMonitor(IbevNode):
         steady = Clock(clock_type=ClockType.STEADY_TIME)
         self.create_timer(p.publish_period_s, self.guard(self._publish_indices), clock=steady)
         self.create_timer(p.flush_period_s, self.guard(self.recorder.flush), clock=steady)
+        master = {self.resolve_topic_name(n) for n, _ in bagio.recorded_topics()
+                  if n == contract.CLOCK or n.startswith("plant/")}
+        self._master_subs = [sub for sub in self.subs if sub.topic_name in master]
+        self._master_seen = False
+        self._taken = 0  # messages taken (any topic, accepted or not)
+        self._taken_when_gone: Optional[int] = None
+        self.create_timer(TIME_MASTER_CHECK_S, self.guard(self._check_time_master),
+                          clock=steady)
         self.get_logger().info(f"recording {len(self.subs)} topics into {self.bag_path} "
                                f"(history depth {self.depth})")
 
@@ -230,6 +244,7 @@ class EnergyMonitor(IbevNode):
         def on_raw(raw: bytes) -> None:
             if self._closed:
                 return
+            self._taken += 1
             t_ns = rec.write(resolved, raw)
             rej, stamp_ns = core.feed_raw(name, raw, msgtype, fast, log_time_ns=t_ns)
             if rej is not None:
@@ -240,6 +255,27 @@ class EnergyMonitor(IbevNode):
                 self._complete()
 
         return on_raw
+
+    def _check_time_master(self) -> None:
+        """Stop by itself once the plant's (or driver's) writers are all gone.
+
+        Everything the plant published and flushed is in this node's reader histories by
+        then, and its callbacks are queued ahead of this timer: the stop waits for one more
+        period in which nothing new was taken, so that they have all run.
+        """
+        if self._closed:
+            return
+        writers = sum(sub.get_publisher_count() for sub in self._master_subs)
+        if writers:
+            self._master_seen, self._taken_when_gone = True, None
+            return
+        if not self._master_seen:
+            return  # not started yet
+        if self._taken_when_gone != self._taken:
+            self._taken_when_gone = self._taken  # something arrived since: one more period
+            return
+        self.stop("time master gone")
+        self.finish()
 
     def _ack(self, stamp_ns: int) -> None:
         """``plant/energy`` stamped ``stamp_ns`` was accepted: ack every ``ack_period_steps``."""
