@@ -89,6 +89,7 @@ def alive(pid: int) -> bool:
 
 
 @pytest.mark.ros
+@pytest.mark.slow
 def test_run_cycle_gives_its_nodes_localhost_and_a_domain_of_its_own(tmp_path):
     env = {k: v for k, v in os.environ.items()
            if k not in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE", "ROS_LOCALHOST_ONLY",

@@ -459,6 +459,7 @@ def assert_watchdog_fault(run, rc, killed):
 
 
 @pytest.mark.ros
+@pytest.mark.slow
 def test_controller_killed_plant_goes_safe_run_incomplete(start_run):
     run = start_run()
     run.wait_progress()
@@ -470,6 +471,7 @@ def test_controller_killed_plant_goes_safe_run_incomplete(start_run):
 
 
 @pytest.mark.ros
+@pytest.mark.slow
 def test_estimator_killed_controller_stops_plant_goes_safe(start_run):
     run = start_run()
     run.wait_progress()
@@ -489,6 +491,7 @@ def test_estimator_killed_controller_stops_plant_goes_safe(start_run):
 
 
 @pytest.mark.ros
+@pytest.mark.slow
 def test_energy_monitor_killed_others_finish_report_from_partial_bag(start_run):
     run = start_run()
     run.wait_progress()
@@ -520,6 +523,7 @@ def test_energy_monitor_killed_others_finish_report_from_partial_bag(start_run):
 
 
 @pytest.mark.ros
+@pytest.mark.slow
 def test_composed_process_killed_report_from_recovered_bag(start_run, long_cycle_csv):
     """--mode composed: one process; killed, the monitor in it dies too: the bag is
     recovered and the report written from it, marked incomplete."""
@@ -540,6 +544,7 @@ def test_composed_process_killed_report_from_recovered_bag(start_run, long_cycle
 
 
 @pytest.mark.ros
+@pytest.mark.slow
 @pytest.mark.parametrize("sig,status", [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
 def test_interrupting_run_cycle_stops_every_child_report_incomplete(start_run, sig, status):
     run = start_run()

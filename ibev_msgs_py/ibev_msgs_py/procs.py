@@ -18,13 +18,14 @@ No rclpy import: the module runs anywhere.
 
 from __future__ import annotations
 
-import ctypes
 import fcntl
 import itertools
 import os
 import random
+import shutil
 import signal
 import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -45,13 +46,23 @@ class ChildTimeout(AssertionError):
     """
 
 
-def _set_parent_death_signal() -> None:
-    """In the child, before exec: SIGTERM when the parent dies (Linux ``prctl``)."""
-    try:
-        libc = ctypes.CDLL(None, use_errno=True)
-        libc.prctl(1, int(signal.SIGTERM), 0, 0, 0)  # PR_SET_PDEATHSIG = 1
-    except (OSError, AttributeError):
-        pass  # not Linux: the group kill still applies
+#: Runs argv[1:] with SIGTERM as its parent-death signal (Linux prctl PR_SET_PDEATHSIG,
+#: which survives the exec); used where util-linux's ``setpriv`` is missing.
+_PDEATHSIG_EXEC = ("import ctypes, os, signal, sys; "
+                   "ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGTERM), 0, 0, 0); "
+                   "os.execvp(sys.argv[1], sys.argv[1:])")
+
+
+def _with_parent_death_signal(cmd: List[str]) -> List[str]:
+    """``cmd`` wrapped so that it gets SIGTERM when its parent dies.
+
+    A wrapper, not ``preexec_fn``: a fork of a process with threads (rclpy's) may deadlock
+    running Python code before the exec.
+    """
+    setpriv = shutil.which("setpriv")
+    if setpriv:
+        return [setpriv, "--pdeathsig", "TERM", "--", *cmd]
+    return [sys.executable, "-c", _PDEATHSIG_EXEC, *cmd]
 
 
 def tail(path: Path, lines: int = TAIL_LINES) -> str:
@@ -118,10 +129,10 @@ class Child:
         with open(self.out_path, "wb") as out:
             err = subprocess.STDOUT if merge_stderr else open(self.err_path, "wb")
             try:
+                argv = self.cmd if own_group else _with_parent_death_signal(self.cmd)
                 self.proc = subprocess.Popen(
-                    self.cmd, env=None if env is None else dict(env), cwd=cwd, stdin=stdin,
-                    stdout=out, stderr=err, start_new_session=own_group,
-                    preexec_fn=None if own_group else _set_parent_death_signal)
+                    argv, env=None if env is None else dict(env), cwd=cwd, stdin=stdin,
+                    stdout=out, stderr=err, start_new_session=own_group)
             finally:
                 if err is not subprocess.STDOUT:
                     err.close()

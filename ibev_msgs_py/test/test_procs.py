@@ -76,10 +76,13 @@ def test_stop_kills_what_ignores_sigterm(tmp_path):
     assert rc == -9 and time.monotonic() - t0 < 30.0
 
 
-def test_a_child_in_its_parents_group_dies_with_the_parent(tmp_path):
+@pytest.mark.parametrize("setpriv", [True, False])
+def test_a_child_in_its_parents_group_dies_with_the_parent(tmp_path, setpriv):
     """own_group=False: the parent's group holds it, and the kernel sends SIGTERM when the
-    parent dies even without a group kill (the parent ends with os._exit here)."""
+    parent dies even without a group kill (the parent ends with os._exit here); through
+    util-linux's setpriv, or the Python wrapper where setpriv is not on PATH."""
     marker = uuid.uuid4().hex
+    path = os.environ["PATH"] if setpriv else os.path.dirname(sys.executable)
     parent = ("import os, sys, time\n"
               "from ibev_msgs_py import procs\n"
               "c = procs.Child([sys.executable, '-c', 'import time; time.sleep(1000)'],\n"
@@ -87,7 +90,8 @@ def test_a_child_in_its_parents_group_dies_with_the_parent(tmp_path):
               "print(c.pid, flush=True)\n"
               "time.sleep(0.5)\n"
               "os._exit(0)\n")
-    res = procs.run([sys.executable, "-c", parent], 60.0, env=dict(os.environ, MARK=marker))
+    res = procs.run([sys.executable, "-c", parent], 60.0,
+                    env=dict(os.environ, MARK=marker, PATH=path))
     assert res.returncode == 0, res.describe()
     assert _gone([int(res.stdout.split()[0])])
     assert procs.processes_with_env("MARK", marker) == {}
