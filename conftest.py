@@ -6,6 +6,8 @@
 * The run holds a ROS domain of its own (``ROS_DOMAIN_ID`` of this process, locked as
   ``run_cycle.sh`` locks its ids), so nothing a test starts uses domain 0 or meets another
   pytest run or ``run_cycle.sh`` on this machine.
+* SIGINT is not inherited as ignored (a run started in the background), so the tests
+  that interrupt ``run_cycle.sh`` with SIGINT test what a user's Ctrl-C does.
 * When a test fails, the exit status and log tail of every child it started through
   :mod:`ibev_msgs_py.procs` is added to its report.
 """
@@ -30,6 +32,11 @@ _session_domain = []
 
 def pytest_configure(config):
     os.environ.setdefault(SESSION_KEY, uuid.uuid4().hex)
+    # Started as a background job of a non-interactive shell (nohup, `&`), this process
+    # ignores SIGINT, and an ignored signal stays ignored in every child: run_cycle.sh could
+    # not trap the SIGINT a test sends it. Children get the default disposition instead.
+    if signal.getsignal(signal.SIGINT) == signal.SIG_IGN:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
     # whatever a test starts without naming a domain gets this run's own, never 0
     domain, lock = procs.hold_ros_domain()
     _session_domain.append(lock)
