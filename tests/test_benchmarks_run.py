@@ -59,17 +59,28 @@ def test_a_benchmark_that_times_out_stops_every_child(ros_env):
     assert procs.processes_with_env("IBEV_SURVIVOR_MARK", marker) == {}
 
 
+def _has_dds(pid):
+    """The process has loaded the ROS middleware (its node exists, DDS is up)."""
+    try:
+        return "librmw_fastrtps" in Path(f"/proc/{pid}/maps").read_text()
+    except OSError:
+        return False
+
+
 def _floor_with_children_up(env, marker):
     """A processes-mode floor that runs far longer than any test, once its five stand-ins
-    are up (six marked processes with the benchmark itself)."""
+    run their nodes (six marked processes with the benchmark, each child with DDS up)."""
     child = procs.Child([sys.executable, "benchmarks/ros_floor.py", "--mode", "processes",
                          "--steps", "100000000"], cwd=ROOT, env=env)
-    t_end = time.monotonic() + 120.0
-    while len(procs.processes_with_env("IBEV_SURVIVOR_MARK", marker)) < 6:
+    t_end = time.monotonic() + 300.0
+    while True:
+        marked = procs.processes_with_env("IBEV_SURVIVOR_MARK", marker)
+        stand_ins = [pid for pid in marked if pid != child.pid]
+        if len(stand_ins) == 5 and all(_has_dds(pid) for pid in stand_ins):
+            return child
         assert child.running(), child.describe()
-        assert time.monotonic() < t_end, "the floor's stand-ins did not start in 120 s"
+        assert time.monotonic() < t_end, f"the floor's stand-ins did not start: {marked}"
         time.sleep(0.1)
-    return child
 
 
 def test_a_benchmark_stopped_by_its_deadline_leaves_no_process(ros_env):
