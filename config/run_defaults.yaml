@@ -11,6 +11,11 @@
     u_max: 1.0
     max_steps: 0                 # 0: stop at reference/end
     ready_timeout_s: 60.0
+    # wall-clock silence of the controller before the safe command (sim: the run then ends
+    # as a fault). The node's own default, 2 s, is for a real drive; in a simulation on a
+    # shared 2-core machine it tripped with no node dead (four vehicles plus a test suite:
+    # no command for 2 s after step 1), so run_cycle.sh allows 10 s.
+    watchdog_timeout_s: 10.0
 /**/estimator:
   ros__parameters:
     x0_source: plant_state       # as the offline runner: x0 = true initial state on design labels

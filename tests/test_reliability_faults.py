@@ -357,6 +357,26 @@ class Run:
             node.destroy_node()
             rclpy.try_shutdown(context=ctx)
 
+    def commands_in_bag(self) -> int:
+        from ibev_energy import bag as bagio
+        try:
+            return sum(1 for topic, *_ in bagio.iter_messages(self.out / "bag")
+                       if topic == "/control/command")
+        except (OSError, ValueError):
+            return 0  # not there yet
+
+    def wait_bag(self, commands=1, timeout_s=RUN_TIMEOUT_S) -> int:
+        """Bounded polling until the bag on disk (flushed once a second) holds ``commands``:
+        for a test that kills the recorder and then reads what it left."""
+        t_end = time.monotonic() + timeout_s
+        while True:
+            assert self.proc.poll() is None, self.child.describe()
+            n = self.commands_in_bag()
+            if n >= commands:
+                return n
+            assert time.monotonic() < t_end, f"no commands on disk: {n}"
+            time.sleep(0.2)
+
     def freeze_monitor(self):
         """SIGSTOP the energy monitor: the plant runs at most its ack window (50 steps)
         further, then holds, so the run cannot reach its end before the test has acted
@@ -495,6 +515,7 @@ def test_estimator_killed_controller_stops_plant_goes_safe(start_run):
 def test_energy_monitor_killed_others_finish_report_from_partial_bag(start_run):
     run = start_run()
     run.wait_progress()
+    run.wait_bag()
     pid = run.pids()["energy_monitor"]
     os.kill(pid, signal.SIGKILL)
     rc = run.wait()
@@ -529,6 +550,7 @@ def test_composed_process_killed_report_from_recovered_bag(start_run, long_cycle
     recovered and the report written from it, marked incomplete."""
     run = start_run(mode="composed", cycle=long_cycle_csv)
     run.wait_progress()
+    run.wait_bag()
     pid = run.pids()["composed"]
     os.kill(pid, signal.SIGKILL)
     rc = run.wait()
