@@ -377,6 +377,17 @@ class Run:
             assert time.monotonic() < t_end, f"no commands on disk: {n}"
             time.sleep(0.2)
 
+    def freeze_monitor_with_data_on_disk(self, attempts=60):
+        """Freeze the monitor at a moment when its bag on disk holds commands: thaw it for
+        another flush period (1 s) while it does not yet."""
+        for _ in range(attempts):
+            self.freeze_monitor()
+            if self.commands_in_bag() >= 1:
+                return
+            self.thaw_monitor()
+            time.sleep(0.5)  # pacing the poll: the monitor flushes once a second
+        raise AssertionError(f"no command on disk after {attempts} flush periods")
+
     def freeze_monitor(self):
         """SIGSTOP the energy monitor: the plant runs at most its ack window (50 steps)
         further, then holds, so the run cannot reach its end before the test has acted
@@ -515,7 +526,7 @@ def test_estimator_killed_controller_stops_plant_goes_safe(start_run):
 def test_energy_monitor_killed_others_finish_report_from_partial_bag(start_run):
     run = start_run()
     run.wait_progress()
-    run.wait_bag()
+    run.freeze_monitor_with_data_on_disk()  # the others cannot finish before it is gone
     pid = run.pids()["energy_monitor"]
     os.kill(pid, signal.SIGKILL)
     rc = run.wait()
