@@ -25,6 +25,7 @@ from typing import Any, Dict, List, Optional
 
 import numpy as np
 
+from ibev_msgs_py import catalogue
 from ibev_controller.design_model import (SPEED_MODELS, TORQUE_MODELS, as_design_model,
                                           from_printed)
 from ibev_controller.lqi import WEIGHT_RULES, design_lqi
@@ -34,16 +35,23 @@ def _cplx(p) -> List[List[float]]:
     return [[float(np.real(z)), float(np.imag(z))] for z in np.atleast_1d(p)]
 
 
-def load_design_model(model: str, source: str, battery: str = "liion",
+def load_design_model(model: str, source: str, battery: Optional[str] = None,
                       params_path: Optional[str] = None, speed_kmh: float = 60.0,
                       fixed: bool = True):
-    """The design model of ``model`` from ``source`` (``paper`` or ``linearized``)."""
+    """The design model of ``model`` from ``source`` (``paper`` or ``linearized``).
+
+    ``battery``: the parameter set to linearize on; None picks the model's own
+    (``ibev_msgs_py.catalogue.chemistry_of``), as ``ibev-sim`` and ``ibev-linearize`` do.
+    """
     if source == "paper":
         return from_printed(model, fixed=fixed)
     from ibev_plant.linearize import linearize  # lazy: CLI-level composition only
     from ibev_plant.params import default_params, load_params
 
-    params = load_params(params_path) if params_path else default_params(battery)
+    if params_path:
+        params = load_params(params_path)
+    else:
+        params = default_params(battery or catalogue.chemistry_of(model))
     lin = linearize(model, params, speed_kmh=speed_kmh)
     return as_design_model(lin, name=model)
 
@@ -81,7 +89,7 @@ def estimator_summary(kind: str, dm, dt_s: float, r_ww: float, r_vv: float,
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="ibev-design", description=__doc__.split("\n\n")[0])
-    p.add_argument("--model", required=True, choices=SPEED_MODELS + TORQUE_MODELS)
+    p.add_argument("--model", required=True, choices=catalogue.MODEL_NAMES)
     p.add_argument("--source", default="linearized", choices=("paper", "linearized"))
     p.add_argument("--q-diag", type=float, nargs="+", default=None,
                    help="Q_z diagonal: kept states + integrator, or all states + integrator")
@@ -90,14 +98,15 @@ def build_parser() -> argparse.ArgumentParser:
                    help="weighting rule (default: 'normalised' on --source linearized, "
                         "'paper_raw' on --source paper, 'raw' when --q-diag/--r are given)")
     p.add_argument("--rate-hz", type=float, default=100.0, help="control rate")
-    p.add_argument("--battery", default="liion", choices=("liion", "leadacid"),
-                   help="parameter set for --source linearized")
+    p.add_argument("--battery", default=None, choices=catalogue.BATTERY_KINDS,
+                   help="parameter set for --source linearized (default: the model's own, "
+                        "lead-acid for IMK/IMT-2 and -4, else lithium-ion)")
     p.add_argument("--params", default=None, help="parameter YAML (overrides --battery)")
     p.add_argument("--speed-kmh", type=float, default=60.0, help="linearization speed")
     p.add_argument("--as-printed", action="store_true",
                    help="paper matrices without the reading fixes (SMK-1 b2 = 905.9)")
     p.add_argument("--estimator", default=None,
-                   choices=("kalman", "kalman_tv", "luenberger4", "luenberger5"))
+                   choices=catalogue.NODE_ESTIMATORS)
     p.add_argument("--r-ww", type=float, default=0.2, help="process-noise PSD")
     p.add_argument("--r-vv", type=float, default=0.2, help="measurement-noise variance")
     p.add_argument("--noise-rule", default=None, choices=("normalised", "paper_raw"),

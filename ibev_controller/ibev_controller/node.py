@@ -38,13 +38,13 @@ from geometry_msgs.msg import TwistStamped, Vector3Stamped
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Header
 
-from ibev_msgs_py import contract, convert
+from ibev_msgs_py import catalogue, contract, convert
 from ibev_msgs_py.validate import Rejected, decode, select_labels
 from ibev_msgs_py.ros import (IbevNode, TIME_MODES, matched_pubs, matched_subs, node_main,
                               param, read_linear_model, validate_fields)
 
 STATE_TOPICS = (contract.ESTIMATE, contract.PLANT_STATE)
-CONTROLLERS = ("lqi", "pi")
+CONTROLLERS = catalogue.CONTROLLERS
 
 
 @dataclass(frozen=True)

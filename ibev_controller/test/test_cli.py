@@ -77,3 +77,20 @@ def test_json_states_the_weighting_rule_and_scales(capsys, argv, rule, n_scales)
     assert len(out["weights"].get("scales", [])) == n_scales
     assert any(f"weights rule {rule!r}" in n or f"weights rule '{rule}'" in n
                for n in out["notes"]) or rule == "paper_raw"
+
+
+@pytest.mark.parametrize("model,chemistry", [("IMK-2", "leadacid"), ("IMT-4", "leadacid"),
+                                             ("IMK-3", "liion"), ("SMK-1", "liion")])
+def test_linearized_design_picks_the_models_own_parameter_set(capsys, model, chemistry):
+    """No --battery: the design is the one on the catalogue's set (as ibev-sim uses it);
+    --battery with the other set is a different design, so the default is not a no-op."""
+    pytest.importorskip("ibev_plant")
+    auto = run_json(capsys, ["--model", model, "--source", "linearized", "--json"])
+    given = run_json(capsys, ["--model", model, "--source", "linearized", "--battery",
+                              chemistry, "--json"])
+    assert auto["K_z"] == given["K_z"]
+    if model.startswith("IM"):
+        other = "liion" if chemistry == "leadacid" else "leadacid"
+        assert main(["--model", model, "--source", "linearized", "--battery", other,
+                     "--json"]) == 2
+        assert "needs a" in capsys.readouterr().err

@@ -33,10 +33,10 @@ import sys
 from pathlib import Path
 from typing import Dict, List, Optional, Sequence
 
-from ibev_msgs_py import contract
+from ibev_msgs_py import catalogue, contract
 
 NODE_ORDER = ("energy_monitor", "profile", "controller", "estimator", "plant")
-ESTIMATORS = ("kalman", "luenberger4", "luenberger5", "none")
+ESTIMATORS = catalogue.RUN_ESTIMATORS
 MODES = ("processes", "composed")
 #: The plant's flow-control window (``ack_window_steps``) in sim runs with the energy
 #: monitor: half the loop QoS depth, so a reader history never holds more than half full.

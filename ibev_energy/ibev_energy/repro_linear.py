@@ -23,14 +23,12 @@ from typing import Dict, Optional, Sequence, Tuple
 import numpy as np
 import scipy.linalg
 
+from ibev_msgs_py import catalogue
 from ibev_energy.repro_verdict import (NOT_REPRODUCED, NOT_REPRODUCIBLE, REPRODUCED,
                                        compare_block, compare_value, find_identity_slot,
                                        integrator_identity, print_unit)
 
-SPEED_MODELS = ("SMK-1", "SMK-2", "IMK-1", "IMK-2", "IMK-3", "IMK-4")
-#: Which reconstructed parameter set each design model is linearized on.
-PARAM_SET = {"SMK-1": "liion", "SMK-2": "liion", "IMK-1": "liion", "IMK-2": "leadacid",
-             "IMK-3": "liion", "IMK-4": "leadacid"}
+SPEED_MODELS = catalogue.SPEED_MODELS
 #: The paper's operating point ("24 V input", omega_m = 1720, i_m = 148) reads as steady
 #: cruise at 60 km/h (paper-consistency.md): that is where we linearize.
 OP_SPEED_KMH = 60.0
@@ -102,9 +100,9 @@ def our_linearization(name: str, speed_kmh: float = OP_SPEED_KMH):
         from ibev_plant.params import default_params
     except Exception as exc:  # a core not there yet is reported, never faked
         return None, f"ibev_plant.linearize not importable ({type(exc).__name__}: {exc})"
-    speed_twin = name.replace("MT-", "MK-")
     try:
-        return linearize(name, default_params(PARAM_SET[speed_twin]), speed_kmh=speed_kmh), None
+        return (linearize(name, default_params(catalogue.chemistry_of(name)),
+                          speed_kmh=speed_kmh), None)
     except Exception as exc:
         return None, f"linearize({name!r}) failed: {type(exc).__name__}: {exc}"
 
@@ -145,7 +143,7 @@ def matrices_for_model(name: str) -> dict:
     if name.startswith("SM") and ours["B"] is not None:
         try:
             from ibev_plant.params import default_params
-            prm = default_params(PARAM_SET[name])
+            prm = default_params(catalogue.chemistry_of(name))
             per_volt = ours["B"] / (prm.motor.k_c * prm.battery.v_nominal_v)
             blocks["B_per_volt"] = compare_block(per_volt, pm["B"], labels=list(names))
             fixed_blocks["B_per_volt"] = compare_block(per_volt, pf["B"], labels=list(names))
@@ -170,7 +168,7 @@ def matrices_for_model(name: str) -> dict:
     if lin is not None and pm["u_op_v"] is not None:
         try:
             from ibev_plant.params import default_params
-            mot = default_params(PARAM_SET[name]).motor
+            mot = default_params(catalogue.chemistry_of(name)).motor
             x = np.asarray(lin.x_op, dtype=float)
             names_o = list(lin.state_names)
             om = x[names_o.index("omega_m_radps")]
@@ -203,7 +201,7 @@ def matrices_for_model(name: str) -> dict:
         "ours": {"A": _arr(ours["A"]), "B": _arr(ours["B"]), "C_speed": _arr(ours["C"]),
                  "C_torque": _arr(c_t), "B_per_volt": _arr(ours.get("B_per_volt")),
                  "x_op": _arr(ours["x_op"]),
-                 "source": (f"linearize({name!r}, default_params({PARAM_SET[name]!r}), "
+                 "source": (f"linearize({name!r}, default_params({catalogue.chemistry_of(name)!r}), "
                             f"speed_kmh={OP_SPEED_KMH})"),
                  "excluded": list(getattr(lin, "excluded", ()) or ()) if lin is not None else None,
                  "notes": list(getattr(lin, "notes", ()) or ()) if lin is not None else None,

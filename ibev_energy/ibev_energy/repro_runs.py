@@ -20,12 +20,14 @@ from typing import Any, Callable, Dict, List, Optional, Sequence
 
 import numpy as np
 
+from ibev_msgs_py import catalogue
+
 #: Report profile name -> cycle names tried in order with ``ibev_profiles.cycles.load_cycle``.
 #: The paper says "WLTP (1800 s)" without the class; class 3b is the regulation cycle for
 #: cars of this power-to-mass ratio with v_max >= 120 km/h (peers-and-data.md).
 CYCLE_CANDIDATES = {"flat": ("flat",), "nedc": ("nedc",), "wltp": ("wltc3b", "wltp", "wltc3")}
 PROFILES = ("flat", "nedc", "wltp")
-SPEED_MODELS = ("SMK-1", "SMK-2", "IMK-1", "IMK-2", "IMK-3", "IMK-4")
+SPEED_MODELS = catalogue.SPEED_MODELS
 
 #: Table 3 cases of Section V.B on IMK-1, flat profile. ``paper_key`` is the TABLE3 row.
 TABLE3_CASES = (

@@ -32,6 +32,7 @@ from typing import Any, Dict, List, Optional, Sequence
 
 import numpy as np
 
+from ibev_msgs_py import catalogue
 from ibev_msgs_py.jsonio import json_safe
 
 from ibev_energy import repro_verdict as rv
@@ -806,7 +807,7 @@ def section_minimum(results: Dict[str, JobResult], profiles: Sequence[str]) -> d
             rep = res.report if (res is not None and res.ok) else {}
             e4 = _ours_value(rep, "E4_Wh")
             plant = rep.get("plant")
-            chem = "leadacid" if plant in ("IMK-2", "IMK-4") else "liion"
+            chem = catalogue.chemistry_of(plant) if plant else "liion"
             d = per_chem[chem]
             law_key = "e4_terminal_wh"
             mins = {reg: d[reg][law_key] for reg in REG_LABEL if reg in d}

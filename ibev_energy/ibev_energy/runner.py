@@ -37,9 +37,8 @@ and ``speed_max_err_kmh``; ``saturated_s = dt_s * #(steps with a saturated comma
 Design model and plant
 ----------------------
 The paper designs every controller on one model and tests it on a nonlinear IBEV plant.
-:data:`DEFAULT_PLANT` is that pairing: SMK-1 -> IMK-1, SMK-2 -> IMK-3, IMK-k -> IMK-k, and
-the torque twins likewise (SMT-1 -> IMT-1, SMT-2 -> IMT-3, IMT-k -> IMT-k). ``model`` names
-the design model; ``design_model`` and ``plant`` override either side independently. The
+``ibev_msgs_py.catalogue.DESIGN_PLANT`` is that pairing: SMK-1 -> IMK-1, SMK-2 -> IMK-3,
+IMK-k -> IMK-k, and the torque twins likewise. ``model`` names the design model; ``design_model`` and ``plant`` override either side independently. The
 design is the LQI (or PI) on ``ibev_plant.linearize.linearize(design_model, params,
 speed_kmh=60)``, the paper's operating point "steady cruise at 60 km/h".
 
@@ -58,23 +57,12 @@ from typing import Any, Callable, Dict, Optional
 import numpy as np
 
 from ibev_energy.indices import EnergyTotals
+from ibev_msgs_py import catalogue
 
-#: Design model -> the nonlinear plant the paper tests it on.
-DEFAULT_PLANT: Dict[str, str] = {
-    "SMK-1": "IMK-1", "SMK-2": "IMK-3",
-    "IMK-1": "IMK-1", "IMK-2": "IMK-2", "IMK-3": "IMK-3", "IMK-4": "IMK-4",
-    "SMT-1": "IMT-1", "SMT-2": "IMT-3",
-    "IMT-1": "IMT-1", "IMT-2": "IMT-2", "IMT-3": "IMT-3", "IMT-4": "IMT-4",
-}
-MODELS = tuple(DEFAULT_PLANT)
-#: Parameter set of each model ("liion" / "leadacid"), as ``ibev_plant.models.default_params_for``
-#: chooses it (Table 1: -1/-3 lithium-ion, -2/-4 lead-acid; the simple models have no battery
-#: and use the lithium-ion vehicle). Kept here as plain data for the run planner.
-CHEMISTRY: Dict[str, str] = {
-    m: ("leadacid" if m.startswith("IM") and m[-1] in "24" else "liion") for m in MODELS
-}
-ESTIMATORS = ("kalman", "luenberger4", "luenberger5", "none")
-CONTROLLERS = ("lqi", "pi")
+#: The twelve design models a run accepts, and the choices of a run (the catalogue's).
+MODELS = catalogue.MODEL_NAMES
+ESTIMATORS = catalogue.RUN_ESTIMATORS
+CONTROLLERS = catalogue.CONTROLLERS
 ENGINES = ("fast", "reference")
 
 #: Operating point of the linearized design model (the paper's steady cruise).
@@ -92,13 +80,6 @@ REPORT_KEYS = (
 # imports and, for the fast engine, loading the compiled loop are done before the clock.
 
 
-def _choice(field_name: str, value: str, accepted) -> str:
-    if value not in accepted:
-        raise ValueError(f"{field_name}: {value!r} is not accepted; "
-                         f"accepted: {', '.join(accepted)}")
-    return value
-
-
 @dataclass(frozen=True)
 class Scenario:
     """One closed-loop run.
@@ -112,7 +93,7 @@ class Scenario:
         ``wltc3b`` ...) or a CSV path.
     design_model, plant : str or None
         Override the design model / the plant; ``None``: ``model`` and its
-        :data:`DEFAULT_PLANT`.
+        ``ibev_msgs_py.catalogue.DESIGN_PLANT``.
     estimator : str
         One of :data:`ESTIMATORS` (``none``: the controller sees the true state).
     controller : str
@@ -144,13 +125,13 @@ class Scenario:
     grade_frac: Optional[float] = None
 
     def __post_init__(self):
-        _choice("model", self.model, MODELS)
+        catalogue.accepted("model", self.model, MODELS)
         if self.design_model is not None:
-            _choice("design_model", self.design_model, MODELS)
+            catalogue.accepted("design_model", self.design_model, MODELS)
         if self.plant is not None:
-            _choice("plant", self.plant, MODELS)
-        _choice("estimator", self.estimator, ESTIMATORS)
-        _choice("controller", self.controller, CONTROLLERS)
+            catalogue.accepted("plant", self.plant, MODELS)
+        catalogue.accepted("estimator", self.estimator, ESTIMATORS)
+        catalogue.accepted("controller", self.controller, CONTROLLERS)
         if not isinstance(self.cycle, str) or not self.cycle:
             raise ValueError(f"cycle: {self.cycle!r}, accepted a cycle name or CSV path")
         if int(self.seed) != self.seed or self.seed < 0:
@@ -164,24 +145,21 @@ class Scenario:
         if self.grade_frac is not None and not (-0.5 <= float(self.grade_frac) <= 0.5):
             raise ValueError(f"grade_frac: {self.grade_frac!r}, accepted [-0.5, 0.5]")
         dm, pl = self.resolved()
-        if (dm[2] == "K") != (pl[2] == "K"):
-            raise ValueError(f"plant: {pl!r} has a different output ({_kind(pl)}) from the "
-                             f"design model {dm!r} ({_kind(dm)}); pair speed with speed "
+        if catalogue.output_kind(dm) != catalogue.output_kind(pl):
+            raise ValueError(f"plant: {pl!r} has a different output "
+                             f"({catalogue.output_kind(pl)}) from the design model {dm!r} "
+                             f"({catalogue.output_kind(dm)}); pair speed with speed "
                              f"(?MK) and torque with torque (?MT) models")
 
     def resolved(self):
         """``(design_model, plant)`` names after applying the defaults."""
         dm = self.design_model or self.model
-        return dm, (self.plant or DEFAULT_PLANT[dm])
+        return dm, (self.plant or catalogue.plant_of(dm))
 
     def label(self) -> str:
         dm, pl = self.resolved()
         return (f"{dm}->{pl} {self.cycle} {self.estimator}/{self.controller}"
                 f"{' noise' if self.noise else ''} seed={self.seed}")
-
-
-def _kind(name: str) -> str:
-    return "speed" if name[2] == "K" else "torque"
 
 
 @dataclass
@@ -228,7 +206,7 @@ def make_controller(kind: str, lin, params_plant, dt_s: float, design_model: str
     objects to reproduce this runner's energies.
     """
     from ibev_controller.lqi import LqiController, design_lqi
-    _choice("controller", kind, CONTROLLERS)
+    catalogue.accepted("controller", kind, CONTROLLERS)
     design = design_lqi(lin, dt_s=dt_s, model=design_model)
     mp = params_plant.motor
     # drive side only: below -i_regen_max_a the plant's friction brake supplies the missing
@@ -372,7 +350,7 @@ def run_scenario(scenario: Scenario, trace_path=None,
         ``reference``: the Python loop over the core objects (the definition);
         ``fast``: ``ibev_energy.fastloop`` (same matrices and kernel, compiled).
     """
-    _choice("engine", engine, ENGINES)
+    catalogue.accepted("engine", engine, ENGINES)
     if engine == "fast":
         from ibev_energy.fastloop import run_fast
         return run_fast(scenario, trace_path=trace_path, progress=progress)

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from ibev_energy import fastloop
-from ibev_energy.runner import (DEFAULT_PLANT, MODELS, REPORT_KEYS, Scenario, absolute_affine,
+from ibev_energy.runner import (MODELS, REPORT_KEYS, Scenario, absolute_affine,
                                 build, run_scenario)
 from ibev_energy.trace import Progress, TraceWriter, read_trace
 
@@ -21,21 +21,13 @@ NUMERIC = [k for k in REPORT_KEYS if k not in ("model", "design_model", "plant",
                                           ("SMT-1", "IMT-1"), ("SMT-2", "IMT-3"),
                                           ("IMT-3", "IMT-3")])
 def test_default_pairing_follows_the_paper(design, plant):
-    assert DEFAULT_PLANT[design] == plant
     assert Scenario(model=design).resolved() == (design, plant)
-
-
-def test_chemistry_table_matches_the_plant_default_params():
-    from ibev_energy.runner import CHEMISTRY
-    from ibev_plant.models import battery_of
-    for m in MODELS:
-        assert CHEMISTRY[m] == ("leadacid" if battery_of(m) == "leadacid" else "liion"), m
 
 
 def test_pairing_overrides_are_independent():
     assert Scenario(model="IMK-1", design_model="SMK-1").resolved() == ("SMK-1", "IMK-1")
     assert Scenario(model="SMK-1", plant="IMK-2").resolved() == ("SMK-1", "IMK-2")
-    assert set(DEFAULT_PLANT) == set(MODELS) and len(MODELS) == 12
+    assert len(MODELS) == 12
 
 
 @pytest.mark.parametrize("kwargs,needle", [

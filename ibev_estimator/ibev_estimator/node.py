@@ -41,12 +41,12 @@ from geometry_msgs.msg import Vector3Stamped
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Header
 
-from ibev_msgs_py import contract, convert
+from ibev_msgs_py import catalogue, contract, convert
 from ibev_msgs_py.validate import Rejected, decode, motor_output, select_labels
 from ibev_msgs_py.ros import (IbevNode, TIME_MODES, matched_pubs, matched_subs, node_main,
                               param, read_linear_model, validate_fields)
 
-KINDS = ("kalman", "kalman_tv", "luenberger4", "luenberger5")
+KINDS = catalogue.NODE_ESTIMATORS
 X0_SOURCES = ("plant_state", "x_op", "zeros")
 OUTPUT_FIELDS = ("auto", "velocity", "effort")
 

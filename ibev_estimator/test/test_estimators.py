@@ -5,6 +5,7 @@ import pytest
 import scipy.linalg
 
 from ibev_estimator import ESTIMATOR_KINDS, continuous_kalman, make_estimator
+from ibev_msgs_py import catalogue
 from ibev_estimator.base import van_loan_q, zoh
 
 
@@ -211,7 +212,7 @@ def test_rigid_direction_is_split_off_for_estimation():
         assert np.max(np.abs(est.poles_discrete)) <= 1.0 + 1e-12
 
 
-SPEED_DESIGN_MODELS = ["SMK-1", "SMK-2", "IMK-1", "IMK-2", "IMK-3", "IMK-4"]
+SPEED_DESIGN_MODELS = catalogue.SPEED_MODELS
 
 
 @pytest.mark.parametrize("name", SPEED_DESIGN_MODELS)

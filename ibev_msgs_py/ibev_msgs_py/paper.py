@@ -24,17 +24,12 @@ from typing import Dict, List, Optional, Tuple
 
 import numpy as np
 
-#: The six speed-control models of Table 1.
-MODEL_NAMES: Tuple[str, ...] = ("SMK-1", "SMK-2", "IMK-1", "IMK-2", "IMK-3", "IMK-4")
+from ibev_msgs_py import catalogue
+
+#: The six speed-control models of Table 1, whose matrices the paper prints.
+MODEL_NAMES: Tuple[str, ...] = catalogue.SPEED_MODELS
 #: Torque-control twins share A and B with their speed twin and use ``C_torque``.
-TORQUE_TWINS: Dict[str, str] = {
-    "SMT-1": "SMK-1",
-    "SMT-2": "SMK-2",
-    "IMT-1": "IMK-1",
-    "IMT-2": "IMK-2",
-    "IMT-3": "IMK-3",
-    "IMT-4": "IMK-4",
-}
+TORQUE_TWINS: Dict[str, str] = catalogue.TWIN
 
 # --------------------------------------------------------------------------------------
 # Section V.A.1: printed blocks, verbatim (row-major lists, as printed)

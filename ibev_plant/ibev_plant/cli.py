@@ -9,7 +9,7 @@ from typing import List, Optional
 
 import numpy as np
 
-from .models import MODEL_NAMES
+from .models import MODEL_NAMES, check_model_name
 
 
 def load_params_file(path: str):
@@ -60,9 +60,10 @@ def _parser() -> argparse.ArgumentParser:
 def main(argv: Optional[List[str]] = None) -> int:
     """Entry point; returns the exit status (2 on a bad model name or arguments)."""
     args = _parser().parse_args(argv)
-    if args.model not in MODEL_NAMES:
-        print(f"ibev-linearize: unknown model {args.model!r}; accepted: "
-              f"{', '.join(MODEL_NAMES)}", file=sys.stderr)
+    try:
+        check_model_name(args.model)
+    except ValueError as exc:
+        print(f"ibev-linearize: error: {exc}", file=sys.stderr)
         return 2
     from .linearize import linearize, paper_matrices
 

@@ -11,19 +11,17 @@ instead of y = omega_m. Every equation lives once, in :mod:`ibev_plant.kernels`;
 from __future__ import annotations
 
 import math
-from typing import Dict, Tuple, Union
+from typing import Tuple, Union
 
 import numpy as np
+
+from ibev_msgs_py.catalogue import (MODEL_NAMES, SPEED_MODELS, TORQUE_MODELS,  # noqa: F401
+                                    TWIN, battery_of, check_model as check_model_name,
+                                    chemistry_of)
 
 from . import kernels as K
 from .params import PlantParams, pack_params
 
-SPEED_MODELS: Tuple[str, ...] = ("SMK-1", "SMK-2", "IMK-1", "IMK-2", "IMK-3", "IMK-4")
-TORQUE_MODELS: Tuple[str, ...] = ("SMT-1", "SMT-2", "IMT-1", "IMT-2", "IMT-3", "IMT-4")
-#: The twelve accepted model names.
-MODEL_NAMES: Tuple[str, ...] = SPEED_MODELS + TORQUE_MODELS
-#: torque twin -> speed twin
-TWIN: Dict[str, str] = dict(zip(TORQUE_MODELS, SPEED_MODELS))
 
 _MECH_RIGID = (("omega_m_radps", "rad/s"), ("i_m_a", "A"))
 _MECH_FLEX = _MECH_RIGID + (("omega_d_radps", "rad/s"), ("omega_w_radps", "rad/s"),
@@ -267,24 +265,11 @@ _CLASSES = {c.speed_name: c for c in (SimpleRigid, SimpleFlexible, IbevRigidLiIo
                                       IbevFlexibleLeadAcid)}
 
 
-def check_model_name(name: str) -> str:
-    """Return ``name`` if it is one of the twelve; else fail with the accepted names."""
-    if name not in MODEL_NAMES:
-        raise ValueError(f"unknown model {name!r}; accepted: {', '.join(MODEL_NAMES)}")
-    return name
-
-
-def battery_of(name: str) -> str:
-    """Battery kind a model needs: 'none', 'liion' or 'leadacid'."""
-    return _CLASSES[TWIN.get(check_model_name(name), name)].battery
-
-
 def default_params_for(name: str) -> PlantParams:
     """The default parameter set that fits model ``name`` (lithium-ion for simple models)."""
     from .params import default_params
 
-    kind = battery_of(name)
-    return default_params("leadacid" if kind == "leadacid" else "liion")
+    return default_params(chemistry_of(name))
 
 
 def make_model(name: str, params: PlantParams = None) -> PlantModel:

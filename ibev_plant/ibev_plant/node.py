@@ -73,13 +73,13 @@ from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import BatteryState, JointState
 from std_msgs.msg import Header
 
-from ibev_msgs_py import contract, convert
+from ibev_msgs_py import catalogue, contract, convert
 from ibev_msgs_py.validate import Rejected, decode
 from ibev_msgs_py.ros import (IbevNode, TIME_MODES, matched_pubs, matched_subs,
                               param, run_nodes, validate_fields)
 from ibev_plant.integrate import COAST_U_C
 
-CHEMISTRIES = ("auto", "liion", "leadacid")
+CHEMISTRIES = ("auto",) + catalogue.BATTERY_KINDS
 #: Exit status of the ``plant`` console script when the watchdog ended a sim run.
 WATCHDOG_EXIT_STATUS = 3
 #: Topics the plant publishes, in the order of one step.
@@ -115,8 +115,7 @@ def parse_labels(text: str) -> Tuple[str, ...]:
 class PlantNodeParams:
     """Parameters of the plant node."""
 
-    model: str = param("IMK-1", "plant model (one of ibev_plant.models.MODEL_NAMES)",
-                       read_only=True)
+    model: str = param("IMK-1", "plant model", choices=catalogue.MODEL_NAMES, read_only=True)
     chemistry: str = param("auto", "battery parameter set; auto: lead-acid for IMK/IMT-2 and -4, "
                            "else lithium-ion (the paper's Table 1)", choices=CHEMISTRIES,
                            read_only=True)
@@ -171,11 +170,6 @@ class PlantNodeParams:
     @property
     def dt_ns(self) -> int:
         return contract.dt_ns_from_rate(self.rate_hz)
-
-
-def chemistry_of(model: str) -> str:
-    """The paper's battery of ``model``: lead-acid for IMK/IMT-2 and -4, else lithium-ion."""
-    return "leadacid" if model.startswith("IM") and model[-1] in "24" else "liion"
 
 
 def make_plant(p: PlantNodeParams, vehicle: Any = None):

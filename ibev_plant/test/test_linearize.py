@@ -120,7 +120,8 @@ def test_cli_linearized_json_round_trips_through_the_loader(tmp_path, capsys):
 def test_cli_unknown_model_lists_names(capsys):
     assert main(["--model", "XYZ-1", "--json"]) == 2
     err = capsys.readouterr().err
-    assert "unknown model 'XYZ-1'; accepted: SMK-1, SMK-2, IMK-1" in err and "IMT-4" in err
+    assert "model: 'XYZ-1' is not accepted; accepted: SMK-1, SMK-2, IMK-1" in err
+    assert "IMT-4" in err
 
 
 def test_paper_torque_twin_uses_torque_row():

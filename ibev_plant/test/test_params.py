@@ -112,7 +112,7 @@ def test_k_e_must_equal_k_t():
 
 
 def test_unknown_model_name_lists_the_twelve():
-    with pytest.raises(ValueError, match=r"unknown model 'IMK-9'; accepted: SMK-1, SMK-2, IMK-1, "
+    with pytest.raises(ValueError, match=r"model: 'IMK-9' is not accepted; accepted: SMK-1, SMK-2, IMK-1, "
                                          r"IMK-2, IMK-3, IMK-4, SMT-1, SMT-2, IMT-1, IMT-2, IMT-3, IMT-4"):
         make_model("IMK-9")
     assert len(MODEL_NAMES) == 12
@@ -132,3 +132,11 @@ def test_pack_is_finite():
     for kind in ("liion", "leadacid"):
         p = pack_params(default_params(kind))
         assert all(math.isfinite(v) for v in p)
+
+
+@pytest.mark.parametrize("name", MODEL_NAMES)
+def test_every_model_builds_on_the_parameter_set_the_catalogue_gives(name):
+    from ibev_msgs_py.catalogue import battery_of
+    from ibev_plant.models import default_params_for
+    model = make_model(name, default_params_for(name))
+    assert model.battery == battery_of(name)

@@ -9,7 +9,7 @@ from scipy.optimize import fsolve
 from ibev_plant import kernels as K
 from ibev_plant.integrate import Plant
 from ibev_plant.linearize import linearize
-from ibev_plant.models import MODEL_NAMES, SPEED_MODELS, make_model
+from ibev_plant.models import MODEL_NAMES, SPEED_MODELS, chemistry_of, make_model
 from ibev_plant.params import default_params, pack_params, with_overrides
 
 V0 = 60.0 / 3.6
@@ -42,11 +42,10 @@ def _coast_analytic(t, params, drag, b_eff=0.0):
     return c * np.tan(np.arctan((V0 + s) / c) - kd * c * t / m) - s
 
 
-@pytest.mark.parametrize("name", ["SMK-1", "SMK-2", "IMK-1", "IMK-2", "IMK-3", "IMK-4"])
+@pytest.mark.parametrize("name", SPEED_MODELS)
 def test_coast_down_matches_drag_plus_rolling(name):
     """Zero command: drive off; deceleration is drag + rolling of the same parameters."""
-    kind = "leadacid" if name in ("IMK-2", "IMK-4") else "liion"
-    params = _no_bearing_friction(kind)
+    params = _no_bearing_friction(chemistry_of(name))
     model = make_model(name, params)
     plant = Plant(model, dt_s=0.01)
     plant.reset(model.x0(V0))
