@@ -18,11 +18,12 @@ from typing import Any, Dict, Mapping, Optional, Tuple, Union
 import numpy as np
 import yaml
 
+from ibev_msgs_py.catalogue import BATTERY_KINDS
+
 from . import kernels as K
 
 DATA_DIR = Path(__file__).resolve().parent / "data"
 TAGS = ("printed", "derived", "assumed")
-BATTERY_KINDS = ("liion", "leadacid")
 INVERTER_MODELS = ("power_balance", "paper_17")
 
 
