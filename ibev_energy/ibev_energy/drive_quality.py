@@ -310,7 +310,23 @@ class Excursion:
 
 @dataclass(frozen=True)
 class BandResult:
-    """WLTP tolerance-band verdict of a run (control rate)."""
+    """WLTP tolerance-band verdict of a run (control rate).
+
+    Attributes
+    ----------
+    outside_s : float
+        Out-of-band steps x dt, s.
+    excursions : int
+        Number of excursions (maximal runs of out-of-band steps).
+    longest_s : float
+        Duration of the longest excursion, s (0 without any).
+    full_load_s, control_s : float
+        ``outside_s`` split by excursion class, s.
+    excursion_list : tuple of Excursion
+        Every excursion in time order (the last one cut at the last step if still open).
+    tolerance_kmh, window_s : float
+        The band used: speed tolerance, km/h, and half-window, s.
+    """
 
     outside_s: float
     excursions: int
@@ -328,6 +344,31 @@ class J2951Result:
 
     Ratings are in percent of the target's figure and NaN where the target's figure is
     zero (a standstill trace has no cycle energy to compare with).
+
+    Attributes
+    ----------
+    ce_driven_j, ce_target_j : float
+        Cycle energy, sum of max(F_rl + F_i, 0) x distance per sample, J.
+    er_pct : float
+        Energy rating, (CE_D - CE_T) / CE_T, %.
+    distance_driven_m, distance_target_m : float
+        Distance, m.
+    dr_pct : float
+        Distance rating, %.
+    eer_pct : float
+        Energy economy rating, [1 - (1 + DR) / (1 + ER)], %.
+    asc_driven_mps, asc_target_mps : float
+        Absolute speed change, sum of |a| x 0.1 s, m/s.
+    ascr_pct : float
+        Absolute speed change rating, %.
+    iw_driven_j, iw_target_j : float
+        Inertial work, sum of F_i x distance where F_i > 0, J.
+    iwr_pct : float
+        Inertial work rating, %.
+    rmsse_kmh : float
+        Root mean square of the smoothed speed difference, km/h.
+    samples_10hz : int
+        Number of 10 Hz samples.
     """
 
     ce_driven_j: float
@@ -349,7 +390,25 @@ class J2951Result:
 
 @dataclass(frozen=True)
 class DriveQualityResult:
-    """Everything :class:`DriveQuality` reports about one run."""
+    """Everything :class:`DriveQuality` reports about one run.
+
+    Attributes
+    ----------
+    steps : int
+        Control steps taken.
+    dt_s, duration_s : float
+        Control period and steps x dt, s.
+    band : BandResult
+        WLTP tolerance band.
+    j2951 : J2951Result
+        SAE J2951 ratings.
+    speed_rmse_kmh : float
+        RMS of driven minus reference speed over the control steps, km/h.
+    road_load : RoadLoad
+        Road load used for the J2951 energies.
+    wltc : WltcCheck or None
+        The vehicle's class check, when given.
+    """
 
     steps: int
     dt_s: float
