@@ -33,7 +33,7 @@ import sys
 from pathlib import Path
 from typing import Dict, List, Optional, Sequence
 
-from ibev_msgs_py import catalogue, contract
+from ibev_msgs_py import catalogue, contract, provenance
 
 NODE_ORDER = ("energy_monitor", "profile", "controller", "estimator", "plant")
 ESTIMATORS = catalogue.RUN_ESTIMATORS
@@ -328,6 +328,9 @@ def plan(model: str, cycle: str, estimator: str, rate_hz: float, noise: bool, se
     # the runner's anti-windup: the plant's drive current limit
     params["controller"]["i_max_a"] = float(
         (vehicle_params or default_params_for(plant_model)).motor.i_max_a)
+    if monitor:
+        params["energy_monitor"].update(_provenance_params(
+            nodes, merged, params, vehicle_params or default_params_for(plant_model), lin))
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)  # before the monitor's check that run_dir exists
     yaml_doc = {}
@@ -349,6 +352,19 @@ def plan(model: str, cycle: str, estimator: str, rate_hz: float, noise: bool, se
             "VEHICLE": merged.get("plant", {}).get("params_path", ""),
             "DESIGN_MODEL": design_model, "PLANT_MODEL": plant_model,
             "DURATION_S": int(ref.n_steps) * dt_ns * 1e-9}
+
+
+def _provenance_params(nodes, merged, params, vehicle, lin) -> Dict[str, str]:
+    """The monitor's provenance parameters: this process's code and package versions and the
+    hash of every node's resolved parameters, the vehicle and the linear model (the run
+    directory left out: where a run is written does not change its result)."""
+    resolved = {name: {k: v for k, v in {**merged.get(name, {}), **params[name]}.items()
+                       if k != "run_dir"} for name in nodes}
+    resolved.update(vehicle=vehicle, linear_model=lin)
+    pf = provenance.report_fields(resolved)
+    return {"code_commit": pf["code_commit"],
+            "code_dirty": {True: "true", False: "false"}.get(pf["code_dirty"], ""),
+            "package_versions": pf["package_versions"], "params_sha256": pf["params_sha256"]}
 
 
 def _plan_main(argv: Sequence[str]) -> int:

@@ -69,7 +69,7 @@ from dataclasses import dataclass, field
 from typing import Any, Deque, Dict, List, Mapping, Optional, Tuple
 
 from ibev_energy import indices
-from ibev_msgs_py import contract
+from ibev_msgs_py import contract, provenance
 # the shared validation pieces (one table of limits, one vocabulary, one throttle); the
 # names are part of this module's interface too (``ibev-analyse``, the monitor node)
 from ibev_msgs_py.validate import (KNOWN_JOINTS, LIMITS, REJECT_REASONS,  # noqa: F401
@@ -683,6 +683,7 @@ class RunMonitor:
             "energy_source": source,
             "energy_step": self.plant_energy_k if source == "plant" else self.last_step,
         })
+        rep.update({k: sc[k] for k in provenance.KEYS if k in sc})
         rep.update(self.counters())
         if rep["complete"]:  # a stopped run misses its rest anyway: complete false says it
             rep.update(lossless_fields(rep))
@@ -728,18 +729,6 @@ def lossless_fields(rep: Dict[str, Any]) -> Dict[str, Any]:
 
 
 def report_keys() -> Tuple[str, ...]:
-    """Keys of the ``ibev-sim --json`` report in its order (the runner's list when importable)."""
-    try:
-        from ibev_energy.runner import REPORT_KEYS
-    except ImportError:  # pragma: no cover - the runner is part of this package
-        return _FALLBACK_KEYS
+    """Keys of the ``ibev-sim --json`` report in its order (the report of both engines)."""
+    from ibev_energy.runner import REPORT_KEYS  # lazy: the runner pulls in the cores
     return tuple(REPORT_KEYS)
-
-
-_FALLBACK_KEYS = (
-    "model", "design_model", "plant", "cycle", "estimator", "controller", "noise", "seed",
-    "rate_hz", "engine", "duration_s", "distance_km", "J1", "J2", "J3", "J4", "E1_V2s",
-    "E2_Wh", "E3_Wh", "E4_Wh", "E4_traction_Wh", "E4_regen_Wh", "friction_brake_Wh",
-    "Wh_per_km", "soc_start", "soc_end", "soc_change", "speed_rmse_kmh",
-    "speed_max_err_kmh", "saturated_s", "steps", "wall_s",
-)

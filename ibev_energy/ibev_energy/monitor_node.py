@@ -65,7 +65,7 @@ from std_msgs.msg import Header
 from ibev_energy import bag as bagio
 from ibev_energy.cdr_fast import FastDecoder
 from ibev_energy.monitor_core import BurstThrottle, MonitorConfig, RunMonitor
-from ibev_msgs_py import contract, convert
+from ibev_msgs_py import contract, convert, provenance
 from ibev_msgs_py.jsonio import write_json_atomic
 from ibev_msgs_py.ros import (IbevNode, TIME_MODES, param, qos_profile, run_nodes, topic_qos,
                               validate_fields)
@@ -108,6 +108,15 @@ class MonitorNodeParams:
     controller: str = param("", "scenario: controller", read_only=True)
     noise: bool = param(False, "scenario: measurement noise on", read_only=True)
     seed: int = param(0, "scenario: noise seed", read_only=True)
+    code_commit: str = param("", "provenance: commit of the code that planned the run (empty: "
+                             "this node's own checkout)", read_only=True)
+    code_dirty: str = param("", "provenance: 'true' if that checkout had changes, 'false' if "
+                            "not, empty: unknown", choices=("", "true", "false"),
+                            read_only=True)
+    package_versions: str = param("", "provenance: name=version list of the planning process",
+                                  read_only=True)
+    params_sha256: str = param("", "provenance: SHA-256 of the run's resolved parameters "
+                               "(empty: of this node's scenario parameters)", read_only=True)
     rate_hz: float = param(100.0, "expected control rate (Hz); fixes the step grid",
                            lo=1.0, hi=10000.0, read_only=True)
     time_mode: str = param("sim", "sim: step 0 at stamp 0; realtime: step 0 at the first "
@@ -149,10 +158,19 @@ class MonitorNodeParams:
         return contract.LOOP_QOS.depth if self.time_mode == "sim" else REALTIME_QUEUE_DEPTH
 
     def scenario(self) -> Dict[str, Any]:
-        return {"model": self.model or None, "design_model": self.design_model or None,
-                "plant": self.plant or None, "cycle": self.cycle or None,
-                "estimator": self.estimator or None, "controller": self.controller or None,
-                "noise": bool(self.noise), "seed": int(self.seed)}
+        """The run's scenario and provenance (copied into the report and the bag)."""
+        sc = {"model": self.model or None, "design_model": self.design_model or None,
+              "plant": self.plant or None, "cycle": self.cycle or None,
+              "estimator": self.estimator or None, "controller": self.controller or None,
+              "noise": bool(self.noise), "seed": int(self.seed)}
+        if self.code_commit or self.params_sha256:  # planned: the planner's provenance
+            sc.update(code_commit=self.code_commit,
+                      code_dirty={"true": True, "false": False}.get(self.code_dirty),
+                      package_versions=self.package_versions,
+                      params_sha256=self.params_sha256)
+        else:  # started by hand (a driver's stack): this node's code and scenario
+            sc.update(provenance.report_fields(sc))
+        return sc
 
 
 def _msg_class(msgtype: str):

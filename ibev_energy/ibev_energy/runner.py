@@ -57,7 +57,7 @@ from typing import Any, Callable, Dict, Optional
 import numpy as np
 
 from ibev_energy.indices import EnergyTotals
-from ibev_msgs_py import catalogue
+from ibev_msgs_py import catalogue, provenance
 
 #: The twelve design models a run accepts, and the choices of a run (the catalogue's).
 MODELS = catalogue.MODEL_NAMES
@@ -75,7 +75,7 @@ REPORT_KEYS = (
     "E2_Wh", "E3_Wh", "E4_Wh", "E4_traction_Wh", "E4_regen_Wh", "friction_brake_Wh",
     "Wh_per_km", "soc_start", "soc_end", "soc_change", "speed_rmse_kmh",
     "speed_max_err_kmh", "saturated_s", "steps", "wall_s",
-)
+) + provenance.KEYS
 # wall_s: seconds of build (linearization, design, filter, reference) + the loop; the
 # imports and, for the fast engine, loading the compiled loop are done before the clock.
 
@@ -324,7 +324,15 @@ def make_report(setup: Setup, energy: Dict[str, float], stats: RunStats, wall_s:
         "saturated_s": stats.saturated_steps * setup.dt_s,
         "steps": int(stats.steps), "wall_s": float(wall_s),
     })
+    rep.update(provenance.report_fields(resolved_parameters(setup)))
     return {k: rep[k] for k in REPORT_KEYS}
+
+
+def resolved_parameters(setup: Setup) -> Dict[str, Any]:
+    """Everything that fixes a run's result besides the code: the scenario and both vehicle
+    parameter sets (what the report's ``params_sha256`` hashes)."""
+    return {"scenario": asdict(setup.scenario), "vehicle_design": setup.params_design,
+            "vehicle_plant": setup.params_plant}
 
 
 #: Columns of the per-step trace (reference engine and fast engine write the same).

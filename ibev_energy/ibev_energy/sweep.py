@@ -18,11 +18,11 @@ import multiprocessing
 import os
 import sys
 import time
-from dataclasses import replace
+from dataclasses import asdict, replace
 from typing import Any, Dict, Iterable, List, Optional, Sequence, TextIO, Tuple
 
 from ibev_energy.runner import REPORT_KEYS, Scenario, run_scenario
-from ibev_msgs_py import jsonio
+from ibev_msgs_py import jsonio, provenance
 from ibev_msgs_py.jsonio import json_safe  # noqa: F401 (re-exported)
 
 CSV_COLUMNS = REPORT_KEYS + ("error",)
@@ -57,6 +57,8 @@ def _worker(args: Tuple[int, Scenario, str]) -> Tuple[int, Dict[str, Any]]:
         rep.update(model=sc.model, design_model=dm, plant=pl, cycle=sc.cycle,
                    estimator=sc.estimator, controller=sc.controller, noise=sc.noise,
                    seed=sc.seed, rate_hz=sc.rate_hz, engine=engine)
+        # the vehicle was not resolved: the hash covers the scenario alone
+        rep.update(provenance.report_fields({"scenario": asdict(sc)}))
         rep["error"] = f"{type(exc).__name__}: {exc}"
     return idx, rep
 

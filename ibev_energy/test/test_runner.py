@@ -10,10 +10,11 @@ from ibev_energy import fastloop
 from ibev_energy.runner import (MODELS, REPORT_KEYS, Scenario, absolute_affine,
                                 build, run_scenario)
 from ibev_energy.trace import Progress, TraceWriter, read_trace
+from ibev_msgs_py import provenance
 
 NUMERIC = [k for k in REPORT_KEYS if k not in ("model", "design_model", "plant", "cycle",
                                                "estimator", "controller", "noise", "engine",
-                                               "wall_s")]
+                                               "wall_s") + provenance.KEYS]
 
 
 @pytest.mark.parametrize("design,plant", [("SMK-1", "IMK-1"), ("SMK-2", "IMK-3"),
@@ -58,6 +59,8 @@ def test_estimator_reads_the_linear_model_in_absolute_form(estimator):
 
 
 def _assert_reports_close(a, b, rel=1e-9):
+    # the same scenario by either engine: the same parameters and code
+    assert {k: a[k] for k in provenance.KEYS} == {k: b[k] for k in provenance.KEYS}
     for k in NUMERIC:
         va, vb = a[k], b[k]
         if isinstance(va, float) and math.isnan(va):
