@@ -279,19 +279,50 @@ settle_monitor() {  # the monitor ends by itself once the plant's writers are go
     fi
   done
 }
+PROGRESS_S="${IBEV_PROGRESS_S:-5}"
+is_number "$PROGRESS_S" || { say "error: IBEV_PROGRESS_S '$PROGRESS_S' is not accepted; accepted: a number of seconds > 0"; exit 2; }
+json_number() {  # key, one-line JSON -> the number (empty for null or absent)
+  sed -n "s/.*\"$1\": *\(-\{0,1\}[0-9][0-9.eE+-]*\).*/\1/p" <<< "$2"
+}
+report_progress() {  # every PROGRESS_S: simulated time, fraction, steps/s, ETA (progress.json)
+  local line step sim prev_step=-1 prev_t now t0
+  t0=$(date +%s.%N); prev_t=$t0
+  trap 'exit 0' TERM   # stopped by the script: quietly (no "Terminated")
+  while :; do
+    # in the background, so TERM ends the wait at once; holding none of the caller's pipes
+    sleep "$PROGRESS_S" </dev/null >/dev/null 2>&1 & wait $!
+    line="$(cat "$OUT/progress.json" 2>/dev/null)" || continue
+    step="$(json_number last_step "$line")"; sim="$(json_number sim_s "$line")"
+    [ -n "$step" ] && [ -n "$sim" ] || continue
+    now=$(date +%s.%N)
+    say "$(awk -v k="$step" -v k0="$prev_step" -v t="$now" -v t0="$prev_t" -v ts="$t0" \
+          -v sim="$sim" -v tot="$DURATION_S" -v n="$N_STEPS" 'BEGIN {
+      rate = (t > t0) ? (k - k0) / (t - t0) : 0
+      frac = (n > 0) ? (k + 1) / n : 0
+      line = sprintf("progress: %.1f s of %.1f s simulated (%.0f %%), %.0f steps/s", sim, tot, 100 * frac, rate)
+      if (rate > 0 && k + 1 < n) {
+        eta = (n - k - 1) / rate
+        if (eta < 100) line = line sprintf(", ETA %.0f s", eta)
+        else line = line sprintf(", ETA %d min %02d s", int(eta / 60), int(eta) % 60)
+      }
+      line = line sprintf(", %.0f s elapsed", t - ts)
+      print line }')"
+    prev_step=$step; prev_t=$now
+  done
+}
 stop_timer() {  # pid of a "( sleep; kill )" timer subshell
   [ -n "$1" ] || return 0
   pkill -TERM -P "$1" 2>/dev/null || true   # its sleep, by parent pid
   kill "$1" 2>/dev/null || true
   wait "$1" 2>/dev/null || true
 }
-INTERRUPTED=""; TIMED_OUT=0; GRACE_OVER=0; WATCHDOG=""; GRACE_TIMER=""
+INTERRUPTED=""; TIMED_OUT=0; GRACE_OVER=0; WATCHDOG=""; GRACE_TIMER=""; REPORTER=""
 trap 'INTERRUPTED=INT' INT
 trap 'INTERRUPTED=TERM' TERM
 trap 'TIMED_OUT=1' USR1
 trap 'GRACE_OVER=1' USR2
 # safety net: whatever ends this script, no child outlives it
-trap 'for p in $(running); do kill -KILL "$p" 2>/dev/null || true; done; stop_timer "$WATCHDOG"; stop_timer "$GRACE_TIMER"' EXIT
+trap 'for p in $(running); do kill -KILL "$p" 2>/dev/null || true; done; stop_timer "$WATCHDOG"; stop_timer "$GRACE_TIMER"; stop_timer "$REPORTER"' EXIT
 
 T0=$(date +%s.%N)
 if [ "$MODE" = composed ]; then
@@ -304,6 +335,9 @@ fi
 # (the timers' output goes to /dev/null: a lingering sleep must not hold the caller's pipes)
 ( sleep "$TIMEOUT_S"; kill -USR1 $$ 2>/dev/null ) >/dev/null 2>&1 </dev/null &
 WATCHDOG=$!
+# progress lines go to stderr and run.log (the caller's stdout gets only the run directory)
+( trap - INT TERM USR1 USR2 EXIT; report_progress ) </dev/null &
+REPORTER=$!
 while :; do
   read -r -a alive <<< "$(running)"
   [ "${#alive[@]}" -gt 0 ] || break
@@ -323,6 +357,7 @@ done
 [ -n "$INTERRUPTED" ] && say "interrupted by SIG$INTERRUPTED: stopping the nodes"
 [ "$TIMED_OUT" = 1 ] && say "error: timeout after $TIMEOUT_S s (IBEV_RUN_TIMEOUT_S); stopping the nodes"
 [ "$GRACE_OVER" = 1 ] && say "grace period of $GRACE_S s over: stopping the remaining nodes"
+stop_timer "$REPORTER"; REPORTER=""
 stop_all
 stop_timer "$WATCHDOG"; stop_timer "$GRACE_TIMER"
 STOP_SIGNAL="$INTERRUPTED"   # a signal from here on is ignored: the report gets finished
@@ -381,6 +416,9 @@ if [ "$PLOTS_DONE" = 0 ] && [ -d "$OUT/bag" ]; then
     say "error: ibev-analyse $OUT/bag --plots $OUT/plots failed (see $LOG)"
     [ "$INCOMPLETE" = 1 ] || exit 1
   fi
+fi
+if [ -f "$REPORT" ]; then  # the summary a person reads (incomplete runs too)
+  "$BIN/python" -m ibev_energy.summary "$REPORT" 2>>"$LOG" | while IFS= read -r l; do say "$l"; done || true
 fi
 if [ -n "$STOP_SIGNAL" ]; then
   say "stopped by SIG$STOP_SIGNAL: $OUT (report.json: complete false, interrupted)"

@@ -45,9 +45,14 @@ def test_help_and_bad_options_fail_with_the_accepted_list():
 @pytest.mark.parametrize("mode", ["composed", "processes"])
 def test_flat_cycle_matches_ibev_sim(mode, tmp_path, offline_flat, run_script):
     out = tmp_path / mode
-    res = run_script(["--mode", mode, "--out", out])
+    res = run_script(["--mode", mode, "--out", out], IBEV_PROGRESS_S="0.5")
     assert res.returncode == 0, res.describe()
     rep = json.loads((out / "report.json").read_text())
+    # the run talks: progress while it runs, a summary at the end, times without round-off
+    assert "1500 steps (15.0 s simulated)" in res.stderr
+    assert "progress: " in res.stderr and "s of 15.0 s simulated" in res.stderr
+    assert f"energy E4 {rep['E4_Wh']:.4g} Wh" in res.stderr
+    assert "run complete, lossless; 1500 steps" in res.stderr
     assert rep["complete"] is True
     assert rep["steps"] == offline_flat["steps"] == 1500
     assert rep["missing_steps"] == 0 and rep["duplicate_steps"] == 0

@@ -351,7 +351,7 @@ def plan(model: str, cycle: str, estimator: str, rate_hz: float, noise: bool, se
     return {"NODES": ",".join(nodes), "N_STEPS": int(ref.n_steps),
             "VEHICLE": merged.get("plant", {}).get("params_path", ""),
             "DESIGN_MODEL": design_model, "PLANT_MODEL": plant_model,
-            "DURATION_S": int(ref.n_steps) * dt_ns * 1e-9}
+            "DURATION_S": int(ref.n_steps) * dt_ns / 1e9}  # exact ns, one rounding
 
 
 def _provenance_params(nodes, merged, params, vehicle, lin) -> Dict[str, str]:

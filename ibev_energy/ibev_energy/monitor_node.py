@@ -84,6 +84,18 @@ INDEX_KEYS = ("J1", "J2", "J3", "J4", "E1_V2s", "E2_Wh", "E3_Wh", "E4_Wh", "E4_t
               "messages_total", "energy_source", "complete")
 
 
+def progress_fields(rep: Dict[str, Any], dt_s: float, state: str) -> Dict[str, Any]:
+    """The live progress of a run (``progress.json``): steps taken, simulated seconds, the
+    planned end once ``reference/end`` arrived (else None), and the energy so far."""
+    last = rep.get("last_step")
+    end = rep.get("end_step")
+    last = -1 if last is None else int(last)
+    return {"state": state, "last_step": last, "end_step": None if end is None else int(end),
+            "sim_s": (last + 1) * dt_s,
+            "end_s": None if end is None else (int(end) + 1) * dt_s,
+            "E4_Wh": rep.get("E4_Wh"), "missing_steps": rep.get("missing_steps")}
+
+
 def _plain_name(field: str, value: str) -> None:
     if not value or value in (".", "..") or "/" in value or "\\" in value or "\0" in value:
         raise ValueError(f"{field}: {value!r} is not accepted; accepted: a plain file name "
@@ -99,6 +111,9 @@ class MonitorNodeParams:
     bag_name: str = param("bag", "bag directory name inside run_dir (must not exist)",
                           read_only=True)
     report_name: str = param("report.json", "report file name inside run_dir", read_only=True)
+    progress_name: str = param("progress.json", "live progress file inside run_dir, rewritten "
+                               "with every energy/indices (what run_cycle.sh prints)",
+                               read_only=True)
     model: str = param("", "scenario: model (copied into the report and bag)", read_only=True)
     design_model: str = param("", "scenario: design model", read_only=True)
     plant: str = param("", "scenario: plant model", read_only=True)
@@ -150,6 +165,7 @@ class MonitorNodeParams:
             raise ValueError(f"run_dir: {self.run_dir!r} is not an existing directory")
         _plain_name("bag_name", self.bag_name)
         _plain_name("report_name", self.report_name)
+        _plain_name("progress_name", self.progress_name)
 
     def history_depth(self) -> int:
         """The depth of the recorded subscriptions (``queue_depth``, 0 resolved by mode)."""
@@ -195,7 +211,8 @@ class EnergyMonitor(IbevNode):
         self.run_dir = Path(p.run_dir).resolve()
         self.bag_path = self.run_dir / p.bag_name
         self.report_path = self.run_dir / p.report_name
-        for target in (self.bag_path, self.report_path):
+        self.progress_path = self.run_dir / p.progress_name
+        for target in (self.bag_path, self.report_path, self.progress_path):
             if target.parent != self.run_dir:  # belt and braces after _plain_name
                 raise ValueError(f"{target} is outside run_dir {self.run_dir}")
         if self.bag_path.exists():
@@ -344,6 +361,8 @@ class EnergyMonitor(IbevNode):
         msg = convert.indices_to_msg(self._stamp_ns(), values, message=state)
         self.pub_indices.publish(msg)
         self.recorder.write(self._indices_topic, serialize_message(msg))
+        write_json_atomic(self.progress_path, progress_fields(rep, self.core.dt_ns * 1e-9,
+                                                              state), indent=None)
 
     def _write_report(self, complete: bool, stopped: Optional[str] = None) -> Dict[str, Any]:
         rep = self.core.report(complete=complete)  # lossless/loss: monitor_core
