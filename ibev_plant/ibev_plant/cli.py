@@ -79,11 +79,9 @@ def main(argv: Optional[List[str]] = None) -> int:
         lin = linearize(args.model, params, speed_kmh=args.speed_kmh)
     if args.reduced:
         lin = lin.reduced()
-    doc = lin.to_dict()
-    text = json.dumps(doc, indent=1)
+    text = json.dumps(lin.to_dict(), indent=1)
     if args.out:
-        with open(args.out, "w") as fh:
-            fh.write(text + "\n")
+        lin.save(args.out)  # the file form of docs/linear_model.md, the same text
     if args.json:
         try:
             print(text)

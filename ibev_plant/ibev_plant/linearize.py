@@ -4,102 +4,25 @@
 that holds that speed, with the fast battery states settled and SOC / extracted charge at
 their initial values), then takes the Jacobians of the kernel derivative by central
 differences (validated against closed-form entries in the tests).
+
+Both return the project's one linear model type, ``ibev_msgs_py.linear_model.LinearModel``
+(deviation form ``x' = A (x - x_op) + B (u - u_op) + c`` with ``c = f(x_op, u_op)``; file
+form: docs/linear_model.md). ``from ibev_plant.linearize import LinearModel`` re-exports it.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, field
-from typing import Any, Dict, List, Optional, Tuple
+from typing import List, Optional, Tuple
 
 import numpy as np
 from scipy.optimize import fsolve
 
+from ibev_msgs_py.linear_model import LinearModel
+
 from . import kernels as K
 from .models import PURE_INTEGRATORS, PlantModel, TWIN, check_model_name, make_model
 from .params import PlantParams
-
-
-@dataclass
-class LinearModel:
-    """x' ~ A (x - x_op) + B (u - u_op) + c ;  y = C x.
-
-    Attributes
-    ----------
-    A : ndarray (n, n)
-    B : ndarray (n,)
-        Input column (input = duty u_c, or volts for the paper's SMK matrices).
-    C : ndarray (n,)
-        Output row (speed: omega_m; torque: k_t at i_m).
-    c : ndarray (n,)
-        Affine offset f(x_op, u_op): non-zero only for pure integrators (angles, SOC, Q_b).
-    x_op : ndarray (n,)
-    u_op : float
-    state_names, state_units : list[str]
-    output_name : str
-    excluded : list[str]
-        Pure-integrator states (absolute angles, SOC, Q_b) a LQI design must leave out.
-    source : str
-        "linearized" or "paper".
-    notes : list[str]
-    model : str
-    speed_to_output : float
-        Output units per m/s of vehicle speed at the operating point (rad/s per m/s for
-        speed models: n / r_w).
-    speed_kmh : float
-    fixes : list[str]
-        Reading fixes applied (paper source only).
-    """
-
-    A: np.ndarray
-    B: np.ndarray
-    C: np.ndarray
-    c: np.ndarray
-    x_op: np.ndarray
-    u_op: float
-    state_names: List[str]
-    state_units: List[str]
-    output_name: str
-    excluded: List[str]
-    source: str
-    notes: List[str] = field(default_factory=list)
-    model: str = ""
-    speed_to_output: float = math.nan
-    speed_kmh: float = math.nan
-    fixes: List[str] = field(default_factory=list)
-
-    def to_dict(self) -> Dict[str, Any]:
-        """JSON-ready dict (floats round-trip exactly through ``json``)."""
-        out = asdict(self)
-        for k, v in out.items():
-            if isinstance(v, np.ndarray):
-                out[k] = v.tolist()
-        return _finite_or_none(out)
-
-    def reduced(self) -> "LinearModel":
-        """The model without the ``excluded`` pure-integrator states."""
-        keep = [i for i, n in enumerate(self.state_names) if n not in self.excluded]
-        ix = np.ix_(keep, keep)
-        return LinearModel(
-            A=self.A[ix], B=self.B[keep], C=self.C[keep], c=self.c[keep],
-            x_op=self.x_op[keep], u_op=self.u_op,
-            state_names=[self.state_names[i] for i in keep],
-            state_units=[self.state_units[i] for i in keep], output_name=self.output_name,
-            excluded=[], source=self.source,
-            notes=self.notes + [f"reduced: removed {', '.join(self.excluded)}"],
-            model=self.model, speed_to_output=self.speed_to_output, speed_kmh=self.speed_kmh,
-            fixes=list(self.fixes))
-
-
-def _finite_or_none(obj):
-    """Replace non-finite floats by None (strict JSON has no NaN) in nested lists/dicts."""
-    if isinstance(obj, dict):
-        return {k: _finite_or_none(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_finite_or_none(v) for v in obj]
-    if isinstance(obj, float) and not math.isfinite(obj):
-        return None
-    return obj
 
 
 def _kernel_f(model: PlantModel, x: np.ndarray, u: float, grade: float = 0.0) -> np.ndarray:
@@ -228,10 +151,10 @@ def linearize(name: str, params: Optional[PlantParams] = None,
     else:
         s2o = pr_torque_slope(model, speed_kmh)
     return LinearModel(A=a, B=b, C=model.output_row(), c=c_off, x_op=x_op, u_op=u_op,
-                       state_names=list(model.state_names), state_units=list(model.state_units),
-                       output_name=model.output_name, excluded=excluded, source="linearized",
-                       notes=notes, model=name, speed_to_output=float(s2o),
-                       speed_kmh=float(speed_kmh))
+                       state_names=model.state_names, state_units=model.state_units,
+                       output_name=model.output_name, output_kind=model.output_kind,
+                       excluded=excluded, source="linearized", notes=notes, model=name,
+                       speed_to_output=float(s2o), speed_kmh=float(speed_kmh))
 
 
 def linearize_at(name: str, x_op, u_op: float, params: Optional[PlantParams] = None,
@@ -256,10 +179,10 @@ def linearize_at(name: str, x_op, u_op: float, params: Optional[PlantParams] = N
     excluded = [s for s in model.state_names if s in PURE_INTEGRATORS]
     s2o = (model.motor_speed_per_vehicle_speed() if model.output_kind == "speed"
            else pr_torque_slope(model, max(model.speed_mps(x_op), 0.1) * 3.6))
-    return LinearModel(A=a, B=b, C=model.output_row(), c=f(x_op, u_op), x_op=x_op.copy(),
-                       u_op=float(u_op), state_names=list(model.state_names),
-                       state_units=list(model.state_units), output_name=model.output_name,
-                       excluded=excluded, source="linearized",
+    return LinearModel(A=a, B=b, C=model.output_row(), c=f(x_op, u_op), x_op=x_op,
+                       u_op=float(u_op), state_names=model.state_names,
+                       state_units=model.state_units, output_name=model.output_name,
+                       output_kind=model.output_kind, excluded=excluded, source="linearized",
                        notes=[f"chosen point, grade {grade_frac:g}; c = f(x_op, u_op)"],
                        model=name, speed_to_output=float(s2o),
                        speed_kmh=float(model.speed_mps(x_op) * 3.6))
@@ -307,6 +230,6 @@ def paper_matrices(name: str, fixed: bool = False) -> LinearModel:
         A=np.asarray(pm["A"], float), B=np.asarray(pm["B"], float).reshape(-1),
         C=np.asarray(c_row, float).reshape(-1), c=np.zeros(n), x_op=x_op, u_op=u_op,
         state_names=list(pm["state_names"]), state_units=["(not stated)"] * n,
-        output_name="T_m" if torque else "omega_m",
+        output_name="T_m" if torque else "omega_m", output_kind="torque" if torque else "speed",
         excluded=[s for s in pm["state_names"] if s in _PAPER_INTEGRATORS],
         source="paper", notes=notes, model=name, fixes=fixes)
