@@ -25,8 +25,7 @@ from typing import Any, Dict, List, Optional
 
 import numpy as np
 
-from ibev_controller.design_model import (SPEED_MODELS, TORQUE_MODELS, as_design_model,
-                                          from_printed)
+from ibev_controller.design_model import SPEED_MODELS, TORQUE_MODELS, from_printed
 from ibev_controller.lqi import WEIGHT_RULES, design_lqi
 
 
@@ -37,15 +36,15 @@ def _cplx(p) -> List[List[float]]:
 def load_design_model(model: str, source: str, battery: str = "liion",
                       params_path: Optional[str] = None, speed_kmh: float = 60.0,
                       fixed: bool = True):
-    """The design model of ``model`` from ``source`` (``paper`` or ``linearized``)."""
+    """The design model (a ``LinearModel``) of ``model`` from ``source`` (``paper`` or
+    ``linearized``)."""
     if source == "paper":
         return from_printed(model, fixed=fixed)
     from ibev_plant.linearize import linearize  # lazy: CLI-level composition only
     from ibev_plant.params import default_params, load_params
 
     params = load_params(params_path) if params_path else default_params(battery)
-    lin = linearize(model, params, speed_kmh=speed_kmh)
-    return as_design_model(lin, name=model)
+    return linearize(model, params, speed_kmh=speed_kmh)
 
 
 def estimator_summary(kind: str, dm, dt_s: float, r_ww: float, r_vv: float,
@@ -53,11 +52,7 @@ def estimator_summary(kind: str, dm, dt_s: float, r_ww: float, r_vv: float,
     """Gain and poles of the estimator ``kind`` on the design model (JSON-friendly)."""
     from ibev_estimator import make_estimator  # the CLI composes; the cores do not
 
-    # the estimator reads c in LinearModel's deviation form; dm.c is the absolute offset
-    lin = {"A": dm.A, "B": dm.B, "C": dm.C, "c": dm.c + dm.A @ dm.x_op + dm.B * dm.u_op,
-           "x_op": dm.x_op, "u_op": dm.u_op, "state_names": dm.state_names,
-           "excluded": dm.excluded}
-    est = make_estimator(kind, lin, dt_s, r_ww=r_ww, r_vv=r_vv, x0=dm.x_op,
+    est = make_estimator(kind, dm, dt_s, r_ww=r_ww, r_vv=r_vv, x0=dm.x_op,
                          noise_rule=noise_rule)
     out: Dict[str, Any] = {"kind": kind, "r_ww": r_ww, "r_vv": r_vv, "dt_s": dt_s,
                            "noise_rule": est.noise_rule, "r_ww_model_units": est.r_ww_model,

@@ -68,9 +68,9 @@ from typing import Any, Dict, List, Optional, Sequence, Tuple
 import numpy as np
 import scipy.linalg
 
-from ibev_msgs_py.linear_model_io import zoh  # noqa: F401 (re-exported)
+from ibev_msgs_py.linear_model import LinearModel, rigid_directions, zoh
 
-from ibev_controller.design_model import DesignModel, as_design_model, speed_twin
+from ibev_controller.design_model import speed_twin
 
 #: The paper's weights (Section V.A.2) per speed model, as (q on every model state,
 #: q on the integrator, R_z). Printed as Q_z = diag(...) over the paper's own state count;
@@ -398,26 +398,6 @@ def _solve_lqr(A_z: np.ndarray, B_z: np.ndarray, Q: np.ndarray, r: float) -> np.
     return (B_z.T @ P / r).reshape(-1)
 
 
-#: Null directions of [A; C] with sigma <= NULL_RTOL * sigma_max are eliminated exactly.
-NULL_RTOL = 1e-12
-
-
-def rigid_directions(A: np.ndarray, C: np.ndarray, rtol: float = NULL_RTOL) -> np.ndarray:
-    """Orthonormal directions ``v`` (n, k) with ``A v = 0`` and ``C v = 0``.
-
-    For the flexible-shaft models this is the rigid-body rotation of all absolute angles
-    (shaft twists unchanged): it moves no other state and not the output, so dropping it is
-    exact. SOC / charge are *not* of this kind (they feed the EMF), they are dropped as states.
-    """
-    M = np.vstack([A, C.reshape(1, -1)])
-    _, sv, Vt = np.linalg.svd(M)
-    if sv[0] == 0.0:
-        return np.zeros((A.shape[0], 0))
-    N = Vt[sv <= rtol * sv[0]].T.copy()
-    N[np.abs(N) < 1e-8] = 0.0          # clean round-off so the support is exact
-    return scipy.linalg.orth(N) if N.shape[1] else N
-
-
 def design_basis(names: Sequence[str], N: np.ndarray) -> Tuple[np.ndarray, List[str]]:
     """Orthonormal basis (n, n-k) of the complement of ``N``, physical where possible.
 
@@ -484,8 +464,9 @@ def design_lqi(lin: Any, q_diag: Optional[Sequence[float]] = None, r: Optional[f
 
     Parameters
     ----------
-    lin : LinearModel-like, dict or DesignModel
-        See :func:`ibev_controller.design_model.as_design_model`.
+    lin : LinearModel, dict or object
+        Read by :meth:`ibev_msgs_py.linear_model.LinearModel.coerce` (an operating point
+        that is not stated is the origin).
     q_diag : sequence of float, optional
         Diagonal of Q_z over the design coordinates plus the integrator (length m+1), or
         over all physical states plus the integrator (length n+1: ``Q = basis^T diag basis``;
@@ -524,7 +505,7 @@ def design_lqi(lin: Any, q_diag: Optional[Sequence[float]] = None, r: Optional[f
     ValueError
         On bad weights, or if an unstable/marginal uncontrollable mode remains.
     """
-    dm: DesignModel = as_design_model(lin, name=model)
+    dm = LinearModel.coerce(lin, model=model)
     if not (dt_s > 0 and np.isfinite(dt_s)):
         raise ValueError(f"dt_s: {dt_s} s, accepted > 0")
     if law not in ("dlqr", "sampled"):
@@ -577,7 +558,7 @@ def design_lqi(lin: Any, q_diag: Optional[Sequence[float]] = None, r: Optional[f
                 break
         if best is None:
             raise ValueError(
-                f"model {dm.name!r}: uncontrollable modes {bad} with Re >= 0 remain and no "
+                f"model {dm.model!r}: uncontrollable modes {bad} with Re >= 0 remain and no "
                 f"pure-integrator state (A[j,j] = 0, not measured) removes them; the LQI "
                 f"problem (33) has no stabilising solution")
         for j in best:
@@ -605,7 +586,7 @@ def design_lqi(lin: Any, q_diag: Optional[Sequence[float]] = None, r: Optional[f
     scale_info: List[str] = []
     if rule in ("paper_raw", "raw"):
         if q_diag is None or r is None:
-            q_def, r_def, wnote = paper_weights(dm.name, m)
+            q_def, r_def, wnote = paper_weights(dm.model, m)
         if q_diag is None:
             q = q_def
             notes.append(wnote if r is None else wnote.split(", R_z")[0] + f"; R_z = {r} given")
@@ -626,12 +607,12 @@ def design_lqi(lin: Any, q_diag: Optional[Sequence[float]] = None, r: Optional[f
                      f"coordinates (tracked output band {TRACK_TOL_FRAC:g}, integrator time "
                      f"{INTEGRATOR_TIME_S:g} s, shaft speeds share one weight)")
         else:
-            q_state, q_int, r_norm = PAPER_WEIGHTS[_paper_twin(dm.name)]
-            if speed_twin(dm.name) != dm.name:
+            q_state, q_int, r_norm = PAPER_WEIGHTS[_paper_twin(dm.model)]
+            if speed_twin(dm.model) != dm.model:
                 q_int = 1.0     # no printed torque weights; TORQUE_Q_INT is for raw SI
             q_norm = np.concatenate([np.full(n, q_state), [q_int]])
             wnote = (f"weights rule 'paper_normalised': the paper's Q_z, R_z of "
-                     f"{_paper_twin(dm.name)} on Bryson-normalised coordinates")
+                     f"{_paper_twin(dm.model)} on Bryson-normalised coordinates")
         if q_diag is not None:
             q_norm = np.asarray(q_diag, dtype=float).reshape(-1)
             if q_norm.size != n + 1:
@@ -655,7 +636,7 @@ def design_lqi(lin: Any, q_diag: Optional[Sequence[float]] = None, r: Optional[f
     try:
         K_z = _solve_lqr(A_z, B_z, np.diag(q), r)
     except (np.linalg.LinAlgError, ValueError) as exc:
-        raise ValueError(f"model {dm.name!r}: ARE (33) failed on the design coordinates "
+        raise ValueError(f"model {dm.model!r}: ARE (33) failed on the design coordinates "
                          f"{list(kept_labels)}: {exc}") from exc
     poles = np.linalg.eigvals(A_z - B_z @ K_z[None, :])
     K_x_c = basis @ K_z[:m]
@@ -679,7 +660,7 @@ def design_lqi(lin: Any, q_diag: Optional[Sequence[float]] = None, r: Optional[f
             Pd = scipy.linalg.solve_discrete_are(Phi_z, Gam_z, np.diag(q) * dt_s,
                                                  np.array([[r * dt_s]]))
         except (np.linalg.LinAlgError, ValueError) as exc:
-            raise ValueError(f"model {dm.name!r}: discrete ARE failed at dt_s = {dt_s}: "
+            raise ValueError(f"model {dm.model!r}: discrete ARE failed at dt_s = {dt_s}: "
                              f"{exc}") from exc
         K_zd = np.linalg.solve(r * dt_s + Gam_z.T @ Pd @ Gam_z, Gam_z.T @ Pd @ Phi_z).reshape(-1)
         if np.max(np.abs(poles_sc)) >= 1.0:
@@ -698,12 +679,13 @@ def design_lqi(lin: Any, q_diag: Optional[Sequence[float]] = None, r: Optional[f
         notes.append("ARE solved on the stabilisable part; excluded states/directions get "
                      "zero gain: " + "; ".join(s for s, _ in excluded))
     return LqiDesign(
-        model=dm.name, mode=dm.output_kind, source=dm.source, state_names=dm.state_names,
+        model=dm.model, mode=dm.output_kind, source=dm.source, state_names=dm.state_names,
         kept=kept_labels, basis=basis, excluded=tuple(excluded), q_diag=q, r=r, K_z=K_z,
         K_x=K_x, K_i=K_i, K_zd=K_zd, K_x_continuous=K_x_c, K_i_continuous=K_i_c, law=law,
         C=dm.C.copy(), x_op=dm.x_op.copy(), u_op=dm.u_op, poles=poles,
         poles_discrete=poles_d, poles_sampled_continuous=poles_sc, dt_s=float(dt_s),
-        speed_to_output=dm.speed_to_output,
+        speed_to_output=(float(dm.speed_to_output) if np.isfinite(dm.speed_to_output)
+                         else None),
         notes=tuple(notes) + dm.notes, weights=rule, scales=tuple(scale_info))
 
 

@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 import scipy.linalg
 
-from ibev_controller.design_model import as_design_model
 from ibev_controller.lqi import (LqiController, augment, design_lqi, uncontrollable_modes,
                                  zoh)
+from ibev_msgs_py.linear_model import LinearModel
 
 
 def first_order(a=2.0, b=3.0, x_op=0.0, u_op=0.0):
@@ -180,8 +180,8 @@ def test_bumpless_start_from_standstill():
 
 
 def simulate(design, lin, r, n_steps, dt, u_min=-1.0, u_max=1.0, x0=None):
-    dm = as_design_model(lin)
-    Ad, Bd, cd = zoh(dm.A, dm.B, dm.c, dt)
+    dm = LinearModel.coerce(lin)
+    Ad, Bd, cd = zoh(dm.A, dm.B, dm.c_abs, dt)
     ctl = LqiController(design, u_min=u_min, u_max=u_max, dt_s=dt)
     x = np.zeros(dm.n_states) if x0 is None else np.asarray(x0, float)
     ys, us, sats = [], [], []
@@ -196,7 +196,7 @@ def simulate(design, lin, r, n_steps, dt, u_min=-1.0, u_max=1.0, x0=None):
 
 def test_affine_model_tracks_with_zero_steady_state_error():
     lin = dict(soc_model(), x_op=[100.0, 5.0, 0.8], u_op=0.2)
-    dm = as_design_model(lin)
+    dm = LinearModel.coerce(lin)
     # affine offset such that x_op is an equilibrium of the (non-soc) rows at u_op
     c = -(dm.A @ dm.x_op + dm.B * dm.u_op)
     c[2] = 0.0
@@ -222,8 +222,8 @@ class WindupController(LqiController):
 def test_anti_windup_freezes_integrator_and_limits_overshoot():
     lin = first_order(1.0, 1.0)
     d = design_lqi(lin, q_diag=[1.0, 100.0], r=1.0, dt_s=0.01)
-    dm = as_design_model(lin)
-    Ad, Bd, cd = zoh(dm.A, dm.B, dm.c, 0.01)
+    dm = LinearModel.coerce(lin)
+    Ad, Bd, cd = zoh(dm.A, dm.B, dm.c_abs, 0.01)
     peaks = {}
     for cls in (LqiController, WindupController):
         ctl = cls(d, u_min=-1, u_max=1)

@@ -3,7 +3,8 @@
 ``make_estimator(kind, lin, dt_s, r_ww=0.2, r_vv=0.2, x0=None)`` builds one of
 ``"kalman"`` (stationary, DARE), ``"kalman_tv"`` (time-varying, filterpy),
 ``"luenberger4"`` (reduced order), ``"luenberger5"`` (full order) or ``"none"``
-(passthrough of the true state). ``lin`` is a ``LinearModel``-like object or dict.
+(passthrough of the true state). ``lin`` is an ``ibev_msgs_py.linear_model.LinearModel``
+(or a dict/object with its fields, read by ``LinearModel.coerce``).
 The paper's noise values are ``R_ww = R_vv = 0.2`` (Section V.B).
 
 Noise rule (``noise_rule=``, see :func:`effective_r_ww`): ``R_vv`` is always the sensor's
@@ -25,7 +26,9 @@ from typing import Any, Optional, Sequence, Tuple
 
 import numpy as np
 
-from ibev_estimator.base import Estimator, EstimatorModel, PassThrough, as_model
+from ibev_msgs_py.linear_model import LinearModel
+
+from ibev_estimator.base import Estimator, PassThrough
 from ibev_estimator.kalman import StationaryKalman, TimeVaryingKalman, continuous_kalman
 from ibev_estimator.luenberger import FullOrderLuenberger, ReducedOrderLuenberger
 
@@ -46,16 +49,18 @@ NOISE_RULES = ("normalised", "paper_raw")
 TRACK_TOL_FRAC = 0.02
 
 
-def effective_r_ww(model: EstimatorModel, r_ww: float,
+def effective_r_ww(model: Any, r_ww: float,
                    noise_rule: Optional[str] = None) -> Tuple[float, str, str]:
     """``(R_ww in model units, rule used, note)`` for the given ``r_ww`` and rule.
 
-    ``None`` picks ``"normalised"`` when the model has a non-zero operating output
-    ``C x_op``, else ``"paper_raw"``. Normalised: ``R_ww / y_tol^2`` with
+    ``model`` is a ``LinearModel`` (or what ``LinearModel.coerce`` reads). ``None`` picks
+    ``"normalised"`` when the model has a non-zero operating output ``C x_op``, else
+    ``"paper_raw"``. Normalised: ``R_ww / y_tol^2`` with
     ``y_tol = TRACK_TOL_FRAC |C x_op|`` (see the module docstring).
     """
     if not (np.isfinite(r_ww) and r_ww > 0):
         raise ValueError(f"r_ww: {r_ww}, accepted > 0")
+    model = LinearModel.coerce(model)
     y_op = abs(float(model.C @ model.x_op))
     rule = noise_rule
     if rule is None:
@@ -86,7 +91,7 @@ def make_estimator(kind: str, lin: Any, dt_s: float, r_ww: float = 0.2, r_vv: fl
     """
     if kind not in ESTIMATOR_KINDS:
         raise ValueError(f"kind: {kind!r}, accepted {list(ESTIMATOR_KINDS)}")
-    model = as_model(lin)
+    model = LinearModel.coerce(lin)
     if kind == "none":
         est = PassThrough(model, dt_s, x0)
         eff, rule, note = float(r_ww), "none", "no filter"
@@ -97,6 +102,6 @@ def make_estimator(kind: str, lin: Any, dt_s: float, r_ww: float = 0.2, r_vv: fl
     return est
 
 
-__all__ = ["make_estimator", "effective_r_ww", "NOISE_RULES", "ESTIMATOR_KINDS", "Estimator", "EstimatorModel", "as_model",
+__all__ = ["make_estimator", "effective_r_ww", "NOISE_RULES", "ESTIMATOR_KINDS", "Estimator",
            "PassThrough", "StationaryKalman", "TimeVaryingKalman", "FullOrderLuenberger",
            "ReducedOrderLuenberger", "continuous_kalman"]

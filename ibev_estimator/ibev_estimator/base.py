@@ -1,8 +1,10 @@
-"""The one estimator interface, the linear model it reads, and shared discretisation.
+"""The one estimator interface and shared discretisation.
 
-Every estimator works on the *absolute* state of an affine design model
-``x' = A x + B u + c``, ``y = C x`` (same labels as ``LinearModel.state_names``) and is
-driven, once per control period, as::
+Every estimator works on the *absolute* state of the project's linear model
+(``ibev_msgs_py.linear_model.LinearModel``, file form docs/linear_model.md): it propagates
+``x' = A x + B u + c_abs``, ``y = C x`` (``c_abs = c - A x_op - B u_op``, the model's
+absolute-form offset; labels ``LinearModel.state_names``) and is driven, once per control
+period, as::
 
     est.predict(u_prev, dt_s)   # apply the command of the previous step (skip at k = 0)
     est.update(y_k)             # correct with the measurement of step k (None: predict only)
@@ -20,81 +22,12 @@ reads ``R_vv`` as a PSD; ``StationaryKalman.L_continuous`` gives that gain.)
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
-from dataclasses import dataclass
-from typing import Any, Optional, Sequence, Tuple
+from typing import Optional, Sequence, Tuple
 
 import numpy as np
 import scipy.linalg
 
-from ibev_msgs_py.linear_model_io import check_linear_shapes, zoh  # noqa: F401 (zoh re-exported)
-
-
-@dataclass(frozen=True)
-class EstimatorModel:
-    """Affine linear model read by the estimators (shapes: A (n, n), B, C, c, x_op (n,)).
-
-    ``c`` is the *absolute* offset, ``x' = A x + B u + c``; :func:`as_model` converts the
-    ``LinearModel`` deviation form into it.
-    """
-
-    A: np.ndarray
-    B: np.ndarray
-    C: np.ndarray
-    c: np.ndarray
-    x_op: np.ndarray
-    state_names: Tuple[str, ...]
-    excluded: Tuple[str, ...] = ()
-
-    def __post_init__(self) -> None:
-        check_linear_shapes(self.A, {"B": self.B, "C": self.C, "c": self.c, "x_op": self.x_op},
-                            self.state_names)
-
-    @property
-    def n(self) -> int:
-        return self.A.shape[0]
-
-
-def _get(obj: Any, key: str, default: Any = None) -> Any:
-    if isinstance(obj, dict):
-        return obj.get(key, default)
-    return getattr(obj, key, default)
-
-
-def as_model(lin: Any) -> EstimatorModel:
-    """Normalise a ``LinearModel``-like object or dict into an :class:`EstimatorModel`.
-
-    ``lin`` needs ``A``, ``B``, ``C``; optional ``c``, ``x_op``, ``u_op``, ``state_names``,
-    ``excluded``. ``c`` is read in ``ibev_plant.linearize.LinearModel``'s *deviation* form,
-    ``x' = A (x - x_op) + B (u - u_op) + c`` with ``c = f(x_op, u_op)`` (ibev_plant/MODELS.md),
-    and converted to the absolute offset the estimators propagate,
-    ``c_abs = c - A x_op - B u_op`` (the same conversion as
-    ``ibev_controller.design_model.as_design_model``). Without ``x_op``/``u_op`` (zeros)
-    both forms coincide. Non-finite ``x_op`` entries / ``u_op`` are read as 0.
-    """
-    if isinstance(lin, EstimatorModel):
-        return lin
-    A = np.atleast_2d(np.asarray(_get(lin, "A"), dtype=float))
-    n = A.shape[0]
-    B = np.asarray(_get(lin, "B"), dtype=float).reshape(-1)
-    C = np.asarray(_get(lin, "C"), dtype=float).reshape(-1)
-    c = _get(lin, "c")
-    c_dev = np.zeros(n) if c is None else np.asarray(c, dtype=float).reshape(-1)
-    x_op = _get(lin, "x_op")
-    x_op = np.zeros(n) if x_op is None else np.asarray(x_op, dtype=float).reshape(-1)
-    x_op = np.where(np.isfinite(x_op), x_op, 0.0)
-    u_raw = _get(lin, "u_op")
-    u_op = 0.0 if u_raw is None else float(np.asarray(u_raw, dtype=float).reshape(-1)[0])
-    u_op = u_op if np.isfinite(u_op) else 0.0
-    if c_dev.shape != (n,) or x_op.shape != (n,) or B.shape != (n,):
-        raise ValueError(f"B, c, x_op: shapes {B.shape}, {c_dev.shape}, {x_op.shape}, "
-                         f"expected ({n},)")
-    c_abs = c_dev - A @ x_op - B * u_op
-    names = _get(lin, "state_names") or [f"x{i}" for i in range(n)]
-    return EstimatorModel(A=A, B=B, C=C, c=c_abs, x_op=x_op,
-                          state_names=tuple(str(s) for s in names),
-                          excluded=tuple(_get(lin, "excluded") or ()))
-
-
+from ibev_msgs_py.linear_model import LinearModel, rigid_directions, zoh
 
 
 def van_loan_q(A: np.ndarray, G: np.ndarray, q_psd: float, dt_s: float) -> np.ndarray:
@@ -125,19 +58,7 @@ def unobservable_modes(A: np.ndarray, C: np.ndarray, stab_tol: float = 1e-9,
     return out
 
 
-def rigid_directions(A: np.ndarray, C: np.ndarray, rtol: float = 1e-12) -> np.ndarray:
-    """Orthonormal ``v`` (n, k) with ``A v = 0`` and ``C v = 0`` (rigid rotation of the
-    absolute shaft angles): unobservable at s = 0 but harmless, it moves nothing else."""
-    M = np.vstack([A, C.reshape(1, -1)])
-    _, sv, Vt = np.linalg.svd(M)
-    if sv[0] == 0.0:
-        return np.zeros((A.shape[0], 0))
-    N = Vt[sv <= rtol * sv[0]].T.copy()
-    N[np.abs(N) < 1e-8] = 0.0          # clean round-off so the support is exact
-    return scipy.linalg.orth(N) if N.shape[1] else N
-
-
-def estimation_basis(m: EstimatorModel) -> Tuple[np.ndarray, list]:
+def estimation_basis(m: LinearModel) -> Tuple[np.ndarray, list]:
     """Orthonormal basis T (n, r) of the coordinates the estimator corrects, and
     (label, reason) of what it leaves uncorrected.
 
@@ -148,7 +69,7 @@ def estimation_basis(m: EstimatorModel) -> Tuple[np.ndarray, list]:
     The gain is ``L = T L_r``; the producer's ``excluded`` labels are *not* dropped unless
     needed (SOC is usually detectable through the EMF).
     """
-    n = m.n
+    n = m.n_states
     N = rigid_directions(m.A, m.C)
     dropped = []
     if N.shape[1]:
@@ -206,15 +127,15 @@ class Estimator(ABC):
 
     kind: str = "base"
 
-    def __init__(self, model: EstimatorModel, dt_s: float, x0: Optional[Sequence[float]]):
+    def __init__(self, model: LinearModel, dt_s: float, x0: Optional[Sequence[float]]):
         if not (dt_s > 0 and np.isfinite(dt_s)):
             raise ValueError(f"dt_s: {dt_s} s, accepted > 0")
         self.model = model
         self.dt_s = float(dt_s)
         self.state_names = model.state_names
-        x0 = np.zeros(model.n) if x0 is None else np.asarray(x0, dtype=float).reshape(-1)
-        if x0.shape != (model.n,):
-            raise ValueError(f"x0: shape {x0.shape}, expected ({model.n},)")
+        x0 = np.zeros(model.n_states) if x0 is None else np.asarray(x0, dtype=float).reshape(-1)
+        if x0.shape != (model.n_states,):
+            raise ValueError(f"x0: shape {x0.shape}, expected ({model.n_states},)")
         self.x0 = x0.copy()
         self.x = x0.copy()
         self._disc_cache = {}
@@ -227,7 +148,7 @@ class Estimator(ABC):
             if not (key > 0 and np.isfinite(key)):
                 raise ValueError(f"dt_s: {dt_s} s, accepted > 0")
             m = self.model
-            self._disc_cache[key] = zoh(m.A, m.B, m.c, key)
+            self._disc_cache[key] = zoh(m.A, m.B, m.c_abs, key)  # absolute states
         return self._disc_cache[key]
 
     def reset(self, x0: Optional[Sequence[float]] = None) -> None:
@@ -301,13 +222,13 @@ class PassThrough(Estimator):
         if y is None:
             return
         arr = np.asarray(y, dtype=float).reshape(-1)
-        if arr.size == self.model.n:
+        if arr.size == self.model.n_states:
             self.x = arr.copy()
 
     @property
     def variances(self) -> np.ndarray:
-        return np.zeros(self.model.n)
+        return np.zeros(self.model.n_states)
 
     @property
     def gain(self) -> np.ndarray:
-        return np.zeros(self.model.n)
+        return np.zeros(self.model.n_states)

@@ -22,8 +22,10 @@ from typing import Optional, Sequence, Tuple
 import numpy as np
 import scipy.linalg
 
-from ibev_estimator.base import (Estimator, EstimatorModel, OutputInjectionEstimator,
-                                 estimation_basis, van_loan_q)
+from ibev_msgs_py.linear_model import LinearModel
+
+from ibev_estimator.base import (Estimator, OutputInjectionEstimator, estimation_basis,
+                                 van_loan_q)
 
 
 def continuous_kalman(A: np.ndarray, B_w: np.ndarray, C: np.ndarray, r_ww: float,
@@ -57,7 +59,7 @@ def _check_noise(r_ww: float, r_vv: float) -> None:
             raise ValueError(f"{name}: {v}, accepted > 0")
 
 
-def discrete_noise(model: EstimatorModel, Ad: np.ndarray, dt_s: float, r_ww: float,
+def discrete_noise(model: LinearModel, Ad: np.ndarray, dt_s: float, r_ww: float,
                    r_vv: float) -> Tuple[np.ndarray, float]:
     """``(Q_d, R_d)`` of the sampled noise model (see module docstring)."""
     _check_noise(r_ww, r_vv)
@@ -83,13 +85,13 @@ class StationaryKalman(OutputInjectionEstimator):
 
     kind = "kalman"
 
-    def __init__(self, model: EstimatorModel, dt_s: float, r_ww: float = 0.2,
+    def __init__(self, model: LinearModel, dt_s: float, r_ww: float = 0.2,
                  r_vv: float = 0.2, x0: Optional[Sequence[float]] = None):
         super().__init__(model, dt_s, x0)
         self.r_ww, self.r_vv = float(r_ww), float(r_vv)
         T, self.dropped = estimation_basis(model)
         self.basis = T
-        n = model.n
+        n = model.n_states
         self.C = model.C.copy()
         self.Qd, self.Rd = discrete_noise(model, self.Ad, self.dt_s, r_ww, r_vv)
         Ad_k, C_k, Q_k = T.T @ self.Ad @ T, self.C @ T, T.T @ self.Qd @ T
@@ -119,13 +121,13 @@ class TimeVaryingKalman(Estimator):
 
     kind = "kalman_tv"
 
-    def __init__(self, model: EstimatorModel, dt_s: float, r_ww: float = 0.2,
+    def __init__(self, model: LinearModel, dt_s: float, r_ww: float = 0.2,
                  r_vv: float = 0.2, x0: Optional[Sequence[float]] = None,
                  p0_diag: Optional[Sequence[float]] = None):
         from filterpy.kalman import KalmanFilter
 
         super().__init__(model, dt_s, x0)
-        n = model.n
+        n = model.n_states
         self.r_ww, self.r_vv = float(r_ww), float(r_vv)
         self.Qd, self.Rd = discrete_noise(model, self.Ad, self.dt_s, r_ww, r_vv)
         self.C = model.C.copy()

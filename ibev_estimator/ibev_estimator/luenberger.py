@@ -18,8 +18,9 @@ import numpy as np
 import scipy.linalg
 import scipy.signal
 
-from ibev_estimator.base import (Estimator, EstimatorModel, OutputInjectionEstimator,
-                                 estimation_basis)
+from ibev_msgs_py.linear_model import LinearModel
+
+from ibev_estimator.base import Estimator, OutputInjectionEstimator, estimation_basis
 from ibev_estimator.kalman import discrete_noise
 
 
@@ -120,7 +121,7 @@ def separate_poles(s: np.ndarray, frac: float = POLE_SEPARATION_FRAC) -> np.ndar
     return s
 
 
-def default_poles(model: EstimatorModel, T: np.ndarray, r_ww: float, r_vv: float,
+def default_poles(model: LinearModel, T: np.ndarray, r_ww: float, r_vv: float,
                   speedup: float, dt_s: float) -> np.ndarray:
     """Observer poles (assumed): the poles of the discrete stationary Kalman filter that
     runs at ``dt_s`` with the same noise (``s = log(z) / dt_s``, :func:`continuous_poles`),
@@ -169,7 +170,7 @@ class FullOrderLuenberger(OutputInjectionEstimator):
 
     kind = "luenberger5"
 
-    def __init__(self, model: EstimatorModel, dt_s: float, r_ww: float = 0.2,
+    def __init__(self, model: LinearModel, dt_s: float, r_ww: float = 0.2,
                  r_vv: float = 0.2, x0: Optional[Sequence[float]] = None,
                  poles: Optional[Sequence[complex]] = None, speedup: float = 2.0):
         super().__init__(model, dt_s, x0)
@@ -177,7 +178,7 @@ class FullOrderLuenberger(OutputInjectionEstimator):
             raise ValueError(f"speedup: {speedup}, accepted > 0")
         T, self.dropped = estimation_basis(model)
         self.basis = T
-        n = model.n
+        n = model.n_states
         if poles is None:
             poles = default_poles(model, T, r_ww, r_vv, speedup, self.dt_s)
         poles = np.asarray(poles, dtype=complex)
@@ -222,13 +223,13 @@ class ReducedOrderLuenberger(Estimator):
 
     kind = "luenberger4"
 
-    def __init__(self, model: EstimatorModel, dt_s: float, r_ww: float = 0.2,
+    def __init__(self, model: LinearModel, dt_s: float, r_ww: float = 0.2,
                  r_vv: float = 0.2, x0: Optional[Sequence[float]] = None,
                  poles: Optional[Sequence[complex]] = None, speedup: float = 2.0):
         super().__init__(model, dt_s, x0)
         if not (speedup > 0 and np.isfinite(speedup)):
             raise ValueError(f"speedup: {speedup}, accepted > 0")
-        n = model.n
+        n = model.n_states
         if n < 2:
             raise ValueError(f"model: {n} state(s), a reduced observer needs >= 2")
         T, self.dropped = estimation_basis(model)
@@ -309,7 +310,7 @@ class ReducedOrderLuenberger(Estimator):
 
     @property
     def variances(self) -> np.ndarray:
-        return np.full(self.model.n, np.nan)
+        return np.full(self.model.n_states, np.nan)
 
     @property
     def gain(self) -> np.ndarray:

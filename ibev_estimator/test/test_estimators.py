@@ -255,8 +255,6 @@ def test_linear_model_is_read_in_deviation_form(name):
     linearize = pytest.importorskip("ibev_plant.linearize").linearize
     lin = linearize(name)
     est = make_estimator("kalman", lin, 0.01, x0=lin.x_op)
-    np.testing.assert_allclose(est.model.c, lin.c - lin.A @ lin.x_op - lin.B * lin.u_op,
-                               rtol=1e-12, atol=1e-12 * np.abs(lin.A @ lin.x_op).max())
     est.predict(lin.u_op, 0.01)
     scale = np.maximum(np.abs(lin.x_op), 1.0)
     np.testing.assert_allclose(est.x, lin.x_op + np.asarray(lin.c) * 0.01,
@@ -265,15 +263,15 @@ def test_linear_model_is_read_in_deviation_form(name):
 
 def test_noise_rule_reads_r_ww_in_normalised_coordinates():
     from ibev_estimator import effective_r_ww
-    from ibev_estimator.base import as_model
+    from ibev_msgs_py.linear_model import LinearModel
     lin = dict(affine_model(), x_op=[300.0, 0.0, 0.0, 0.0])
-    m = as_model(lin)
+    m = LinearModel.coerce(lin)
     y_tol = 0.02 * abs(float(m.C @ m.x_op))
     eff, rule, note = effective_r_ww(m, 0.2)
     assert rule == "normalised" and eff == pytest.approx(0.2 / y_tol ** 2, rel=1e-12)
     assert "tolerance band" in note
     assert effective_r_ww(m, 0.2, "paper_raw")[:2] == (0.2, "paper_raw")
-    assert effective_r_ww(as_model(affine_model()), 0.2)[1] == "paper_raw"   # no x_op
+    assert effective_r_ww(affine_model(), 0.2)[1] == "paper_raw"   # no x_op
     with pytest.raises(ValueError, match="noise_rule: 'loose', accepted"):
         effective_r_ww(m, 0.2, "loose")
     # the filter built by make_estimator uses the effective value; the ratio is what counts
