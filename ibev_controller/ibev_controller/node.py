@@ -1,7 +1,8 @@
 """``controller`` node: estimate and reference in, stamped command out.
 
 Thin: parameters -> :class:`ControllerNodeParams`, the linear model file (read-only
-parameter ``linear_model_path``) -> ``design_lqi`` + ``LqiController`` (pure core).
+parameter ``linear_model_path``; format: docs/linear_model.md) -> ``design_lqi`` +
+``LqiController`` (pure core).
 
 Event-driven on stamps, unchanged between sim and realtime: when it holds the state
 (``estimator/state``, or ``plant/state`` with ``state_topic`` for the estimator "none") *and*
@@ -39,6 +40,7 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Header
 
 from ibev_msgs_py import contract, convert
+from ibev_msgs_py.linear_model import LinearModel
 from ibev_msgs_py.validate import Rejected, decode, select_labels
 from ibev_msgs_py.ros import (IbevNode, TIME_MODES, matched_pubs, matched_subs, node_main,
                               param, read_linear_model, validate_fields)
@@ -112,11 +114,11 @@ def parse_floats(text: str) -> Optional[list]:
         raise ValueError(f"q_diag: {text!r} is not a comma-separated list of numbers") from None
 
 
-def make_core(p: ControllerNodeParams, lin: Dict[str, Any]):
+def make_core(p: ControllerNodeParams, lin: LinearModel):
     """The pure core: the LQI (or PI tuned on it) designed on the model file."""
     from ibev_controller.lqi import LqiController, design_lqi
     dt_s = p.dt_ns * 1e-9
-    name = p.model or lin.get("model") or lin.get("name") or None
+    name = p.model or lin.model or None
     design = design_lqi(lin, q_diag=parse_floats(p.q_diag),
                         r=None if math.isnan(p.r) else p.r, dt_s=dt_s, model=name)
     limits = None
@@ -126,7 +128,7 @@ def make_core(p: ControllerNodeParams, lin: Dict[str, Any]):
         return LqiController(design, u_min=p.u_min, u_max=p.u_max, dt_s=dt_s,
                              i_limits_a=limits)
     from ibev_controller.pi import PiController, tune_pi
-    gains = tune_pi(design, np.asarray(lin["A"]), np.asarray(lin["B"]))
+    gains = tune_pi(design, lin.A, lin.B)
     kw = {}
     if limits is not None:
         kw = {"i_limits_a": limits, "i_index": list(design.state_names).index("i_m_a")}
@@ -154,9 +156,9 @@ class ControllerNode(IbevNode):
         if core is None:
             lin = read_linear_model(self)  # a malformed file: a parameter error (exit 2)
             core = make_core(p, lin)
-            state_names = lin["state_names"]
+            state_names = lin.state_names
             if speed_to_output is None:
-                speed_to_output = lin.get("speed_to_output")
+                speed_to_output = lin.speed_to_output  # NaN if the file has none
         if not math.isnan(p.speed_to_output):
             speed_to_output = p.speed_to_output
         if speed_to_output is None or not math.isfinite(float(speed_to_output)):

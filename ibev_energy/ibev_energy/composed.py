@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import math
 import shlex
 import sys
@@ -245,7 +244,7 @@ def plan(model: str, cycle: str, estimator: str, rate_hz: float, noise: bool, se
     """
     from ibev_energy.runner import Scenario
     from ibev_plant.models import default_params_for
-    from ibev_msgs_py.linear_model_io import load_linear_model
+    from ibev_msgs_py.linear_model import LinearModel
     from ibev_profiles.cycles import load_cycle
     from ibev_profiles.reference import Reference
 
@@ -321,10 +320,9 @@ def plan(model: str, cycle: str, estimator: str, rate_hz: float, noise: bool, se
     if not Path(linear_model).exists():
         from ibev_plant.linearize import linearize
         Path(linear_model).parent.mkdir(parents=True, exist_ok=True)
-        Path(linear_model).write_text(json.dumps(
-            linearize(design_model, vehicle_params).to_dict(), indent=1) + "\n")
-    lin = load_linear_model(linear_model)
-    params["plant"]["state_labels"] = ",".join(lin["state_names"])
+        linearize(design_model, vehicle_params).save(linear_model)
+    lin = LinearModel.load(linear_model)
+    params["plant"]["state_labels"] = ",".join(lin.state_names)
     # the runner's anti-windup: the plant's drive current limit
     params["controller"]["i_max_a"] = float(
         (vehicle_params or default_params_for(plant_model)).motor.i_max_a)

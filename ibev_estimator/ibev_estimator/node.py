@@ -1,7 +1,8 @@
 """``estimator`` node: measurements and the last command in, stamped state estimate out.
 
 Thin: parameters -> :class:`EstimatorNodeParams`, the linear model file (``ibev-linearize
---json``, read-only parameter ``linear_model_path``) -> ``make_estimator`` (pure core).
+--json``, read-only parameter ``linear_model_path``; format: docs/linear_model.md) ->
+``make_estimator`` (pure core).
 
 Event-driven on stamps, the same in both time modes, with one difference in how strictly
 the command of the previous step is awaited:
@@ -34,7 +35,7 @@ counted (``dropped`` in the ``IBEV_INPUTS`` line).
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, Dict, Optional
+from typing import Dict, Optional
 
 import numpy as np
 from geometry_msgs.msg import Vector3Stamped
@@ -42,6 +43,7 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Header
 
 from ibev_msgs_py import contract, convert
+from ibev_msgs_py.linear_model import LinearModel
 from ibev_msgs_py.validate import Rejected, decode, motor_output, select_labels
 from ibev_msgs_py.ros import (IbevNode, TIME_MODES, matched_pubs, matched_subs, node_main,
                               param, read_linear_model, validate_fields)
@@ -97,17 +99,14 @@ class EstimatorNodeParams:
         return contract.dt_ns_from_rate(self.rate_hz)
 
 
-def output_field_of(lin: Dict[str, Any], choice: str) -> str:
+def output_field_of(lin: LinearModel, choice: str) -> str:
     """Which ``JointState`` field carries y for this model (``velocity`` or ``effort``)."""
     if choice != "auto":
         return choice
-    name = str(lin.get("model") or lin.get("name") or "")
-    out = str(lin.get("output_name") or lin.get("output_kind") or "").lower()
-    torque = name[1:3] == "MT" or out.startswith("t_") or "torque" in out
-    return "effort" if torque else "velocity"
+    return "effort" if lin.output_kind == "torque" else "velocity"
 
 
-def make_core(p: EstimatorNodeParams, lin: Dict[str, Any], x0=None):
+def make_core(p: EstimatorNodeParams, lin: LinearModel, x0=None):
     """The pure core: ``make_estimator(kind, lin, dt_s, r_ww, r_vv, x0)``."""
     from ibev_estimator import make_estimator
     return make_estimator(p.kind, lin, p.dt_ns * 1e-9, r_ww=p.r_ww, r_vv=p.r_vv, x0=x0)
@@ -132,8 +131,10 @@ class EstimatorNode(IbevNode):
         if core_factory is None:
             lin = read_linear_model(self)  # a malformed file: a parameter error (exit 2)
             core_factory = lambda x0: make_core(p, lin, x0)  # noqa: E731
-            state_names = lin["state_names"]
-            self.x_op = np.asarray(lin.get("x_op", np.zeros(len(state_names))), dtype=float)
+            state_names = lin.state_names
+            # x0_source x_op: the operating point the filter works about (zeros if the file
+            # has none; entries it leaves null read as 0, as make_estimator reads them)
+            self.x_op = np.array(LinearModel.coerce(lin).x_op)
             self.field = output_field_of(lin, p.output_field)
         else:
             self.x_op = np.zeros(len(state_names))

@@ -106,15 +106,15 @@ def test_cli_paper_fixed_applies_reading_fix(capsys):
 
 
 def test_cli_linearized_json_round_trips_through_the_loader(tmp_path, capsys):
-    from ibev_msgs_py.linear_model_io import load_linear_model
+    from ibev_msgs_py.linear_model import LinearModel
 
     out = tmp_path / "imk1.json"
     assert main(["--model", "IMK-1", "--speed-kmh", "50", "--json", "--out", str(out)]) == 0
     doc = json.loads(capsys.readouterr().out)
     assert doc["state_names"] == ["omega_m_radps", "i_m_a", "v_c1_v", "v_c2_v", "soc_frac"]
     assert doc["x_op"][0] == pytest.approx(50 / 3.6 * 5.278 / 0.28, rel=1e-3)
-    loaded = load_linear_model(out)
-    np.testing.assert_array_equal(loaded["A"], linearize("IMK-1", speed_kmh=50.0).A)
+    loaded = LinearModel.load(out)
+    np.testing.assert_array_equal(loaded.A, linearize("IMK-1", speed_kmh=50.0).A)
 
 
 def test_cli_unknown_model_lists_names(capsys):

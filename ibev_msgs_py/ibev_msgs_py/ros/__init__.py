@@ -51,6 +51,7 @@ except ImportError:  # pragma: no cover - every rclpy of Jazzy has it
     _RCLError = RuntimeError
 
 from ibev_msgs_py import cdr, contract
+from ibev_msgs_py.linear_model import LinearModel
 from ibev_msgs_py.validate import InputGuard
 
 #: Prefix of the one stdout line per node with its input rejections (``inputs_report``).
@@ -321,7 +322,7 @@ class IbevNode(Node):
         parameter error naming the node, the parameter, the file and ``accepted``.
 
         Example: ``with self.config_file("linear_model_path", "a JSON object ..."):
-        lin = load_linear_model(p.linear_model_path)``.
+        lin = LinearModel.load(p.linear_model_path)``.
         """
         path = getattr(self.params, name)
         try:
@@ -442,34 +443,22 @@ def _context_ok(context) -> bool:
         return False
 
 
-#: What a ``linear_model_path`` parameter accepts (estimator, controller).
+#: What a ``linear_model_path`` parameter accepts (estimator, controller); the file form is
+#: documented in docs/linear_model.md.
 LINEAR_MODEL_ACCEPTED = ("a JSON object (ibev-linearize --json) with A (n x n), B and C (n "
                          "numbers each) and state_names (n labels); optional c and x_op "
-                         "(n numbers), u_op and speed_to_output (numbers)")
+                         "(n numbers), u_op and speed_to_output (numbers) and the other "
+                         "LinearModel fields (docs/linear_model.md)")
 
 
-def read_linear_model(node: IbevNode, name: str = "linear_model_path") -> Dict[str, Any]:
-    """The linear model file of ``node``'s parameter ``name``, read and checked.
+def read_linear_model(node: IbevNode, name: str = "linear_model_path") -> LinearModel:
+    """The ``LinearModel`` of the file in ``node``'s parameter ``name``, read and checked.
 
-    :func:`ibev_msgs_py.linear_model_io.load_linear_model`, plus the optional entries the
-    nodes use (``c``, ``x_op``: n numbers; ``u_op``, ``speed_to_output``: a number). A file
-    that cannot be read, is not JSON or is malformed raises :class:`ConfigError`.
+    :meth:`ibev_msgs_py.linear_model.LinearModel.load` (docs/linear_model.md). A file that
+    cannot be read, is not JSON or is malformed raises :class:`ConfigError`.
     """
-    import numpy as np
-    from ibev_msgs_py.linear_model_io import load_linear_model
     with node.config_file(name, LINEAR_MODEL_ACCEPTED) as path:
-        lin = load_linear_model(path)
-        n = len(lin["state_names"])
-        for key in ("c", "x_op"):
-            if lin.get(key) is not None and np.asarray(lin[key]).size != n:
-                raise ValueError(f"{key}: {np.asarray(lin[key]).size} entries, expected {n}")
-        for key in ("u_op", "speed_to_output"):
-            if lin.get(key) is not None:
-                try:
-                    float(lin[key])
-                except (TypeError, ValueError):
-                    raise ValueError(f"{key}: {lin[key]!r} is not a number") from None
-    return lin
+        return LinearModel.load(path, label=name)
 
 
 def _type_name(msg_type) -> str:
