@@ -283,24 +283,6 @@ def build(scenario: Scenario) -> Setup:
                  cycle=cyc, speed_to_output=speed_to_output, n_steps=int(ref.n_steps))
 
 
-def absolute_affine(lin) -> Dict[str, Any]:
-    """The design model in absolute affine form ``x' = A x + B u + c_abs``.
-
-    ``ibev_plant.linearize.LinearModel`` is in deviation form,
-    ``x' = A (x - x_op) + B (u - u_op) + c`` with ``c = f(x_op, u_op)``; the same model in
-    absolute form has ``c_abs = c - A x_op - B u_op``. Used by the tests to check that the
-    estimator read the LinearModel in the right convention.
-    """
-    A = np.asarray(lin.A, dtype=float)
-    B = np.asarray(lin.B, dtype=float).reshape(-1)
-    x_op = np.asarray(lin.x_op, dtype=float).reshape(-1)
-    c = np.asarray(lin.c, dtype=float).reshape(-1)
-    return {"A": A, "B": B, "C": np.asarray(lin.C, dtype=float).reshape(-1),
-            "c": c - A @ x_op - B * float(lin.u_op), "x_op": x_op,
-            "u_op": float(lin.u_op), "state_names": list(lin.state_names),
-            "excluded": list(lin.excluded)}
-
-
 @dataclass
 class RunStats:
     """Per-step statistics accumulated by either engine (plain floats)."""

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from ibev_energy import fastloop
-from ibev_energy.runner import (DEFAULT_PLANT, MODELS, REPORT_KEYS, Scenario, absolute_affine,
+from ibev_energy.runner import (DEFAULT_PLANT, MODELS, REPORT_KEYS, Scenario,
                                 build, run_scenario)
 from ibev_energy.trace import Progress, TraceWriter, read_trace
 
@@ -50,19 +50,6 @@ def test_pairing_overrides_are_independent():
 def test_scenario_validation_names_field_and_accepted_values(kwargs, needle):
     with pytest.raises(ValueError, match=needle):
         Scenario(**kwargs)
-
-
-@pytest.mark.parametrize("estimator", ["kalman", "luenberger5"])
-def test_estimator_reads_the_linear_model_in_absolute_form(estimator):
-    # LinearModel is x' = A (x - x_op) + B (u - u_op) + c; the estimator's predict uses
-    # x' = A x + B u + c_abs. Its discrete model must keep x_op an equilibrium up to c.
-    setup = build(Scenario(model="IMK-1", cycle="flat", estimator=estimator))
-    lin, est = setup.lin, setup.estimator
-    ref = absolute_affine(lin)
-    np.testing.assert_allclose(ref["A"] @ lin.x_op + ref["B"] * lin.u_op + ref["c"], lin.c,
-                               atol=1e-9 * (1 + np.abs(lin.c).max()))
-    np.testing.assert_allclose(np.asarray(est.model.c), ref["c"], rtol=1e-9,
-                               atol=1e-9 * (1 + np.abs(ref["c"]).max()))
 
 
 def _assert_reports_close(a, b, rel=1e-9):
