@@ -29,13 +29,14 @@ from pathlib import Path
 from typing import Any, Dict, Optional, Sequence, Tuple
 
 from ibev_energy import bag as bagio
+from ibev_msgs_py import provenance
 from ibev_energy.cdr_fast import FastDecoder
 from ibev_energy.monitor_core import MonitorConfig, RunMonitor
 from ibev_msgs_py import contract, convert, jsonio
 
 #: Scenario metadata keys stored in the bag and copied into the report.
 SCENARIO_KEYS = ("model", "design_model", "plant", "cycle", "estimator", "controller",
-                 "noise", "seed", "engine")
+                 "noise", "seed", "engine") + provenance.KEYS
 
 
 def infer_rate_hz(path, samples: int = 64) -> Optional[float]:
