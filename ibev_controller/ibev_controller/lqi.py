@@ -70,6 +70,7 @@ import scipy.linalg
 
 from ibev_msgs_py.linear_model import LinearModel, rigid_directions, zoh
 
+from ibev_controller import kernels
 from ibev_controller.design_model import speed_twin
 
 #: The paper's weights (Section V.A.2) per speed model, as (q on every model state,
@@ -692,8 +693,8 @@ def design_lqi(lin: Any, q_diag: Optional[Sequence[float]] = None, r: Optional[f
 class LqiController:
     """Discrete LQI law with saturation, conditional-integration anti-windup, bumpless start.
 
-    Per call of :meth:`step` (``x_hat`` shape (n,), reference ``r`` in output units), in
-    exactly this order (a fused loop must reproduce it bit-for-bit)::
+    Per call of :meth:`step` (``x_hat`` shape (n,), reference ``r`` in output units), the
+    kernel :func:`ibev_controller.kernels.lqi_step` (which the fused loop calls too) does::
 
         dx = x_hat - x_op                     # elementwise, float64
         e  = r - float(np.dot(C, x_hat))      # tracking error
@@ -781,14 +782,46 @@ class LqiController:
             # i_min = -inf: no lower condition (e.g. a friction brake takes over below it)
             self.i_lo_trip = (i_min + i_margin_frac * abs(i_min)
                               if -np.inf < i_min < 0 else -np.inf)
+        #: constants of :func:`ibev_controller.kernels.lqi_step` (the law itself lives there)
+        self.prm = np.zeros(kernels.N_LQI)
+        Q = kernels.Lqi
+        self.prm[[Q.U_OP, Q.K_I, Q.U_MIN, Q.U_MAX, Q.DT, Q.I_HI, Q.I_LO, Q.BUMPLESS,
+                  Q.U_START]] = (self.u_op, self.K_i, self.u_min, self.u_max, self.dt_s,
+                                 self.i_hi_trip, self.i_lo_trip, 1.0 if self.bumpless else 0.0,
+                                 self.u_start)
+        self.K_x = np.ascontiguousarray(self.K_x)
+        self.C = np.ascontiguousarray(self.C)
+        self.x_op = np.ascontiguousarray(self.x_op)
+        self.st = kernels.new_state()
         self.reset()
 
     def reset(self, integrator: float = 0.0) -> None:
         """Zero the integrator (or set it) and re-arm the bumpless start."""
-        self.integrator = float(integrator)
-        self.started = False
-        self.saturated = False
-        self.u_unsat = 0.0
+        self.st[:] = kernels.new_state(float(integrator))
+
+    @property
+    def integrator(self) -> float:
+        """Integrator state x_i (output unit * s)."""
+        return float(self.st[kernels.Law.XI])
+
+    @integrator.setter
+    def integrator(self, value: float) -> None:
+        self.st[kernels.Law.XI] = float(value)
+
+    @property
+    def started(self) -> bool:
+        """True once the first step ran (the bumpless start is spent)."""
+        return bool(self.st[kernels.Law.STARTED])
+
+    @property
+    def saturated(self) -> bool:
+        """True if the last command was clipped."""
+        return bool(self.st[kernels.Law.SAT])
+
+    @property
+    def u_unsat(self) -> float:
+        """The last unsaturated command."""
+        return float(self.st[kernels.Law.V])
 
     def reference_from_speed(self, speed_mps: float) -> float:
         """Output-unit reference (omega_m rad/s) for a vehicle speed (speed mode only)."""
@@ -798,29 +831,6 @@ class LqiController:
 
     def step(self, x_hat: np.ndarray, r: float) -> float:
         """One control period: returns the duty ``u_c``; see the class docstring."""
-        x_hat = np.asarray(x_hat, dtype=float)
-        dx = x_hat - self.x_op
-        e = float(r) - float(np.dot(self.C, x_hat))
-        first = False
-        if not self.started:
-            if self.bumpless and self.K_i != 0.0:
-                self.integrator = (self.u_op - float(np.dot(self.K_x, dx)) - self.u_start) / self.K_i
-                first = True
-            self.started = True
-        v = self.u_op - float(np.dot(self.K_x, dx)) - self.K_i * self.integrator
-        if first:
-            v = self.u_start    # exact: the line above equals it only up to round-off
-        u = min(max(v, self.u_min), self.u_max)
-        sat = u != v
-        ok = (not sat) or (v > self.u_max and self.K_i * e > 0) or (v < self.u_min and self.K_i * e < 0)
-        if self.i_limits_a is not None:
-            i = x_hat[self.i_index]
-            if i >= self.i_hi_trip and -self.K_i * e > 0:
-                ok = False
-            if i <= self.i_lo_trip and -self.K_i * e < 0:
-                ok = False
-        if ok:
-            self.integrator = self.integrator + self.dt_s * e
-        self.saturated = sat
-        self.u_unsat = v
-        return u
+        x_hat = np.ascontiguousarray(x_hat, dtype=float)
+        return float(kernels.lqi_step(x_hat, float(r), self.K_x, self.C, self.x_op,
+                                      self.i_index, self.prm, self.st))

@@ -7,11 +7,13 @@ so the energy claim "LQI uses less energy than PI" can be checked on equal terms
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Optional, Tuple
 
 import numpy as np
 
+from ibev_controller import kernels
 from ibev_controller.lqi import LqiDesign, zoh
 
 
@@ -99,6 +101,13 @@ class PiController:
             # i_min = -inf: no lower condition (e.g. a friction brake takes over below it)
             self.i_lo_trip = (i_min + i_margin_frac * abs(i_min)
                               if -np.inf < i_min < 0 else -np.inf)
+        #: constants of :func:`ibev_controller.kernels.pi_law` (the law itself lives there)
+        self.prm = np.zeros(kernels.N_PI)
+        P = kernels.Pi
+        self.prm[[P.K_P, P.K_I, P.U_MIN, P.U_MAX, P.DT, P.I_HI, P.I_LO]] = (
+            self.kp, self.ki, self.u_min, self.u_max, self.dt_s, self.i_hi_trip, self.i_lo_trip)
+        self.Cc = None if self.C is None else np.ascontiguousarray(self.C)
+        self.st = kernels.new_state()
         self.reset()
 
     @classmethod
@@ -107,35 +116,33 @@ class PiController:
         return cls(gains.kp, gains.ki, dt_s, u_min, u_max, C, **kwargs)
 
     def reset(self, integrator: float = 0.0) -> None:
-        self.integrator = float(integrator)
-        self.saturated = False
+        """Set the integrator (default 0) and clear the saturation flag."""
+        self.st[:] = kernels.new_state(float(integrator))
+
+    @property
+    def integrator(self) -> float:
+        return float(self.st[kernels.Law.XI])
+
+    @integrator.setter
+    def integrator(self, value: float) -> None:
+        self.st[kernels.Law.XI] = float(value)
+
+    @property
+    def saturated(self) -> bool:
+        """True if the last command was clipped."""
+        return bool(self.st[kernels.Law.SAT])
 
     def step(self, x_hat_or_y, r: float) -> float:
         """One control period; returns the duty."""
         arr = np.asarray(x_hat_or_y, dtype=float)
-        is_state = not (arr.ndim == 0 or arr.size == 1)
-        if not is_state:
-            y = float(arr.reshape(-1)[0])
-        else:
-            if self.C is None or self.C.size != arr.size:
-                raise ValueError(f"x_hat: {arr.size} states given but C has "
-                                 f"{None if self.C is None else self.C.size} entries")
-            y = float(np.dot(self.C, arr))
-        e = float(r) - y
-        v = self.kp * e + self.ki * self.integrator
-        u = min(max(v, self.u_min), self.u_max)
-        sat = u != v
-        ok = (not sat) or (v > self.u_max and self.ki * e < 0) or (v < self.u_min and self.ki * e > 0)
-        if self.i_limits_a is not None and is_state:
-            i = arr[self.i_index]
-            if i >= self.i_hi_trip and self.ki * e > 0:
-                ok = False
-            if i <= self.i_lo_trip and self.ki * e < 0:
-                ok = False
-        if ok:
-            self.integrator = self.integrator + self.dt_s * e
-        self.saturated = sat
-        return u
+        if arr.ndim == 0 or arr.size == 1:   # the measured output: no current condition
+            return float(kernels.pi_law(float(arr.reshape(-1)[0]), float(r), math.nan,
+                                        self.prm, self.st))
+        if self.C is None or self.C.size != arr.size:
+            raise ValueError(f"x_hat: {arr.size} states given but C has "
+                             f"{None if self.C is None else self.C.size} entries")
+        return float(kernels.pi_step(np.ascontiguousarray(arr), float(r), self.Cc,
+                                     self.i_index, self.prm, self.st))
 
 
 def _step_metrics(y: np.ndarray, dt_s: float, y_final: Optional[float] = None) -> Tuple[float, float]:

@@ -1,26 +1,25 @@
 """The fused closed loop: plant kernel, estimator, controller and statistics in one compiled loop.
 
 Same scenario, same objects as :mod:`ibev_energy.runner` (the reference engine), same step
-order; this module only *reads* the plain matrices those objects expose and replays their
-documented per-step equations in one ``numba.njit`` function that calls the plant's own
-kernel (``ibev_plant.kernels.rk4_step_inplace`` and ``signals``), so there is one copy of
-every plant equation. A test checks both engines give the same report to 1e-9 relative.
+order. Every law is called, not restated: the plant's kernels
+(``ibev_plant.kernels.rk4_step_inplace``, ``signals``), the estimator kernels
+(``ibev_estimator.kernels``) and the control-law kernels (``ibev_controller.kernels``) that
+the classes of the reference engine and the ROS nodes call too. This module only wires them
+into one ``numba.njit`` loop over the matrices and state vectors those objects expose.
 
-Replayed equations (see the docstrings they come from):
+Per step k:
 
 * measurement (``Plant.measure``): signals at ``(x_k, u_{k-1}, grade_{k-1})``;
   ``y = omega_m`` (speed models) or ``T_m`` (torque models), plus
   ``sqrt(r_vv) * n_k`` with ``n_k`` drawn in sequence from ``default_rng(seed)`` (chunk by
-  chunk; the same stream as ``standard_normal(n_steps + 1)``) when
-  noise is on (one draw per ``measure()`` call; the reference engine calls it n + 1 times);
-* estimator ``kalman`` / ``luenberger5`` (``StationaryKalman``, ``FullOrderLuenberger``):
-  ``x = x + L (y - C x)`` then ``x = Ad x + Bd u + cd``;
-  ``luenberger4`` (``ReducedOrderLuenberger``): the z2 / y_last recursion with F, G, H, h, Lr
-  and ``x = Tinv [y_last; z2]``; ``none``: the true state, when every design label is a
-  plant state (otherwise the reference engine is used, :func:`supports`);
-* controller ``LqiController.step`` (with the drive current-limit condition of its
-  anti-windup) / ``PiController.step``;
-* plant: ``u`` clipped to [-1, 1], ``rk4_step_inplace(model_id, x, u, grade_k, dt, n_sub, p)``.
+  chunk; the same stream as ``standard_normal(n_steps + 1)``) when noise is on;
+* estimator update with ``y_k`` (``kalman`` / ``luenberger5``: ``linear_update``;
+  ``luenberger4``: ``reduced_update`` and ``reduced_estimate``; ``none``: the true state,
+  when every design label is a plant state, otherwise the reference engine runs,
+  :func:`supports`);
+* controller (``lqi_step`` / ``pi_step``), statistics, trace row;
+* estimator predict with ``u_k``; plant: ``u`` clipped to [-1, 1],
+  ``rk4_step_inplace(model_id, x, u, grade_k, dt, n_sub, p)``.
 
 The loop runs in chunks of :data:`CHUNK` steps so that progress can be reported and a trace
 streamed to disk with bounded memory.
@@ -38,6 +37,9 @@ from typing import Callable, Optional
 
 import numpy as np
 
+from ibev_msgs_py.jit import jit
+from ibev_controller import kernels as CK
+from ibev_estimator import kernels as EK
 from ibev_plant import kernels as K
 
 from ibev_energy.runner import (RunResult, RunStats, Scenario, Setup, build, make_report,
@@ -48,47 +50,26 @@ CHUNK = 20000
 
 EST_NONE, EST_LINEAR, EST_REDUCED = 0, 1, 2
 CTL_LQI, CTL_PI = 0, 1
-#: Indices into the float64 controller/estimator state vector ``cs``.
-CS_XI, CS_STARTED, CS_SAT, CS_YLAST, CS_YPRED, CS_PREDICTED = 0, 1, 2, 3, 4, 5
 #: Indices into the statistics vector ``st``.
 ST_SQERR, ST_MAXERR, ST_SATSTEPS = 0, 1, 2
 #: Indices into the run-constants vector ``rc``.
-(RC_DT, RC_S2O, RC_NOISE_SD, RC_KI, RC_UOP, RC_UMIN, RC_UMAX, RC_KP, RC_PI_KI,
- RC_USTART, RC_BUMPLESS, RC_CTL_DT, RC_I_HI, RC_I_LO) = range(14)
-N_RC = 14
+RC_DT, RC_S2O, RC_NOISE_SD = range(3)
+N_RC = 3
 
-if K.HAVE_NUMBA:
-    import numba
-
-    def _jit(fn):
-        return numba.njit(cache=True, fastmath=False)(fn)
-else:  # pragma: no cover
-    def _jit(fn):
-        return fn
-
-
-@_jit
-def _dot(a, b):
-    s = 0.0
-    for i in range(a.size):
-        s += a[i] * b[i]
-    return s
+_jit = jit
 
 
 @_jit
 def _chunk(k0, k1, model_id, torque_out, p, n_sub, x, work, sig, up,
            ref_v, ref_g, noise, rc,
-           est_kind, Ad, Bd, cd, Ce, L, xh, proj,
-           F, G, H, h, Lr, Tinv, A11, A12, B1, c1, z2, w,
-           ctl_kind, Kx, Cc, x_op, i_index, cs, st, trace, want_trace):
+           est_kind, Ad, Bd, cd, Ce, L, xh, ework, proj,
+           F, G, H, h, Lr, Tinv, A11, A12, B1, c1, z2, w, rs,
+           ctl_kind, Kx, Cc, x_op, i_index, prm, ls, st, trace, want_trace):
     """Steps k0 .. k1-1; every array argument is updated in place (see module docstring)."""
     n = xh.size
     dt = rc[RC_DT]
     s2o = rc[RC_S2O]
     nsd = rc[RC_NOISE_SD]
-    m2 = z2.size
-    dxv = np.empty(n)
-    zz = np.empty(n)
     for k in range(k0, k1):
         # ---- measure(k): signals at the held command of the previous step ----
         K.signals(model_id, x, up[0], up[1], p, sig)
@@ -101,25 +82,10 @@ def _chunk(k0, k1, model_id, torque_out, p, n_sub, x, work, sig, up,
         speed = sig[K.Sig.SPEED]
         # ---- estimator update(y_k) ----
         if est_kind == EST_LINEAR:
-            innov = y - _dot(Ce, xh)
-            for i in range(n):
-                xh[i] = xh[i] + L[i] * innov
+            EK.linear_update(xh, L, Ce, y)
         elif est_kind == EST_REDUCED:
-            if cs[CS_PREDICTED] == 0.0:
-                cs[CS_YLAST] = y
-            else:
-                for i in range(m2):
-                    z2[i] = w[i] + Lr[i] * y
-                cs[CS_YLAST] = y
-                cs[CS_PREDICTED] = 0.0
-            zz[0] = cs[CS_YLAST]
-            for i in range(m2):
-                zz[i + 1] = z2[i]
-            for i in range(n):
-                s = 0.0
-                for j in range(n):
-                    s += Tinv[i, j] * zz[j]
-                xh[i] = s
+            EK.reduced_update(y, True, Lr, z2, w, rs)
+            EK.reduced_estimate(Tinv, rs[EK.Reduced.Y_LAST], z2, xh)
         else:
             for i in range(n):
                 xh[i] = x[proj[i]]
@@ -127,45 +93,10 @@ def _chunk(k0, k1, model_id, torque_out, p, n_sub, x, work, sig, up,
         v_ref = ref_v[k - k0]
         r = s2o * v_ref
         if ctl_kind == CTL_LQI:
-            for i in range(n):
-                dxv[i] = xh[i] - x_op[i]
-            e = r - _dot(Cc, xh)
-            kdx = _dot(Kx, dxv)
-            ki = rc[RC_KI]
-            first = False
-            if cs[CS_STARTED] == 0.0:
-                if rc[RC_BUMPLESS] != 0.0 and ki != 0.0:
-                    cs[CS_XI] = (rc[RC_UOP] - kdx - rc[RC_USTART]) / ki
-                    first = True
-                cs[CS_STARTED] = 1.0
-            v = rc[RC_UOP] - kdx - ki * cs[CS_XI]
-            if first:
-                v = rc[RC_USTART]   # as LqiController.step: exact bumpless start
-            u = min(max(v, rc[RC_UMIN]), rc[RC_UMAX])
-            sat = u != v
-            ok = (not sat) or (v > rc[RC_UMAX] and ki * e > 0) or (v < rc[RC_UMIN] and ki * e < 0)
-            i_m = xh[i_index]
-            if i_m >= rc[RC_I_HI] and -ki * e > 0:
-                ok = False
-            if i_m <= rc[RC_I_LO] and -ki * e < 0:
-                ok = False
-            if ok:
-                cs[CS_XI] = cs[CS_XI] + rc[RC_CTL_DT] * e
+            u = CK.lqi_step(xh, r, Kx, Cc, x_op, i_index, prm, ls)
         else:
-            e = r - _dot(Cc, xh)
-            ki = rc[RC_PI_KI]
-            v = rc[RC_KP] * e + ki * cs[CS_XI]
-            u = min(max(v, rc[RC_UMIN]), rc[RC_UMAX])
-            sat = u != v
-            ok = (not sat) or (v > rc[RC_UMAX] and ki * e < 0) or (v < rc[RC_UMIN] and ki * e > 0)
-            i_m = xh[i_index]
-            if i_m >= rc[RC_I_HI] and ki * e > 0:
-                ok = False
-            if i_m <= rc[RC_I_LO] and ki * e < 0:
-                ok = False
-            if ok:
-                cs[CS_XI] = cs[CS_XI] + rc[RC_CTL_DT] * e
-        cs[CS_SAT] = 1.0 if sat else 0.0
+            u = CK.pi_step(xh, r, Cc, i_index, prm, ls)
+        sat = ls[CK.Law.SAT] != 0.0
         # ---- statistics and trace of step k (x_hat after update, before predict) ----
         err = abs(v_ref - speed) * 3.6
         st[ST_SQERR] += err * err
@@ -189,22 +120,9 @@ def _chunk(k0, k1, model_id, torque_out, p, n_sub, x, work, sig, up,
                 trace[row, 10 + i] = xh[i]
         # ---- estimator predict(u_k) ----
         if est_kind == EST_LINEAR:
-            for i in range(n):
-                s = 0.0
-                for j in range(n):
-                    s += Ad[i, j] * xh[j]
-                zz[i] = s + Bd[i] * u + cd[i]
-            for i in range(n):
-                xh[i] = zz[i]
+            EK.linear_predict(xh, Ad, Bd, cd, u, ework)
         elif est_kind == EST_REDUCED:
-            yl = cs[CS_YLAST]
-            for i in range(m2):
-                s = 0.0
-                for j in range(m2):
-                    s += F[i, j] * z2[j]
-                w[i] = s + G[i] * yl + H[i] * u + h[i]
-            cs[CS_YPRED] = A11 * yl + _dot(A12, z2) + B1 * u + c1
-            cs[CS_PREDICTED] = 1.0
+            EK.reduced_predict(u, F, G, H, h, A11, A12, B1, c1, z2, w, rs)
         # ---- plant step(u_k): t_k -> t_{k+1} ----
         uc = min(max(u, -1.0), 1.0)
         g = ref_g[k - k0]
@@ -233,8 +151,8 @@ def _f(a, shape=None):
 
 
 def _arrays(setup: Setup):
-    """Everything the compiled loop needs, read from the objects of ``setup``."""
-    sc = setup.scenario
+    """Everything the compiled loop needs, read from the objects of ``setup`` (copies of
+    their state, so a run leaves the objects as they were built)."""
     plant, est, ctl, lin = setup.plant, setup.estimator, setup.controller, setup.lin
     n = len(lin.state_names)
     rc = np.zeros(N_RC)
@@ -243,9 +161,8 @@ def _arrays(setup: Setup):
     rc[RC_NOISE_SD] = math.sqrt(plant.noise.r_vv) if plant.noise.enabled else 0.0
     e1, e2 = np.zeros(1), np.zeros((1, 1))
     a = dict(Ad=e2, Bd=e1, cd=e1, Ce=e1, L=e1, F=e2, G=e1, H=e1, h=e1, Lr=e1,
-             Tinv=e2, A11=0.0, A12=e1, B1=0.0, c1=0.0, z2=e1, w=e1)
+             Tinv=e2, A11=0.0, A12=e1, B1=0.0, c1=0.0, z2=e1, w=e1, rs=np.zeros(EK.N_REDUCED))
     proj = np.zeros(n, dtype=np.int64)
-    cs = np.zeros(6)
     if est is None:
         est_kind = EST_NONE
         names = list(plant.model.state_names)
@@ -259,29 +176,15 @@ def _arrays(setup: Setup):
         est_kind = EST_REDUCED
         a.update(F=_f(est.F), G=_f(est.G), H=_f(est.H), h=_f(est.h), Lr=_f(est.Lr),
                  Tinv=_f(est.Tinv), A11=float(est.A11), A12=_f(est.A12), B1=float(est.B1),
-                 c1=float(est.c1), z2=_f(est.z2).copy(), w=_f(est._w).copy())
+                 c1=float(est.c1), z2=_f(est.z2).copy(), w=_f(est.w).copy(),
+                 rs=_f(est.rs).copy())
         xh = _f(est.x).copy()
-        cs[CS_YLAST] = float(est.y_last)
-        cs[CS_PREDICTED] = 1.0 if est._predicted else 0.0
-    if sc.controller == "lqi":
+    if setup.scenario.controller == "lqi":
         ctl_kind = CTL_LQI
-        Kx, Cc, x_op = _f(ctl.K_x), _f(ctl.C), _f(ctl.x_op)
-        rc[RC_KI], rc[RC_UOP] = ctl.K_i, ctl.u_op
-        rc[RC_USTART], rc[RC_BUMPLESS] = ctl.u_start, 1.0 if ctl.bumpless else 0.0
-        cs[CS_XI] = ctl.integrator
-        cs[CS_STARTED] = 1.0 if ctl.started else 0.0
-        # current-limit condition of the anti-windup (+-inf trips never when not set)
-        i_index = max(int(ctl.i_index), 0)
-        rc[RC_I_HI], rc[RC_I_LO] = ctl.i_hi_trip, ctl.i_lo_trip
+        Kx, x_op = _f(ctl.K_x), _f(ctl.x_op)
     else:
         ctl_kind = CTL_PI
-        i_index = max(int(ctl.i_index), 0)
-        rc[RC_I_HI], rc[RC_I_LO] = ctl.i_hi_trip, ctl.i_lo_trip
         Kx, x_op = np.zeros(n), np.zeros(n)
-        Cc = _f(ctl.C)
-        rc[RC_KP], rc[RC_PI_KI] = ctl.kp, ctl.ki
-        cs[CS_XI] = ctl.integrator
-    rc[RC_UMIN], rc[RC_UMAX], rc[RC_CTL_DT] = ctl.u_min, ctl.u_max, ctl.dt_s
     # reference and noise of one chunk at a time (run_setup fills them per chunk)
     size = max(1, min(CHUNK, setup.n_steps))
     noise = np.zeros(size if plant.noise.enabled else 1)
@@ -290,14 +193,15 @@ def _arrays(setup: Setup):
                 p=_f(plant.p), n_sub=int(plant.n_sub), x=plant.kernel_state,
                 work=np.empty((6, plant.kernel_state.size)), sig=np.empty(K.NSIG),
                 up=np.zeros(2), ref_v=np.zeros(size), ref_g=np.zeros(size),
-                noise=noise, rc=rc, est_kind=est_kind, xh=xh, proj=proj,
-                ctl_kind=ctl_kind, Kx=Kx, Cc=Cc, x_op=x_op, i_index=i_index, cs=cs, **a)
+                noise=noise, rc=rc, est_kind=est_kind, xh=xh, ework=np.empty(n), proj=proj,
+                ctl_kind=ctl_kind, Kx=Kx, Cc=_f(ctl.C), x_op=x_op, i_index=int(ctl.i_index),
+                prm=_f(ctl.prm).copy(), ls=_f(ctl.st).copy(), **a)
 
 
 _ORDER = ("model_id", "torque_out", "p", "n_sub", "x", "work", "sig", "up", "ref_v", "ref_g",
-          "noise", "rc", "est_kind", "Ad", "Bd", "cd", "Ce", "L", "xh", "proj", "F", "G", "H",
-          "h", "Lr", "Tinv", "A11", "A12", "B1", "c1", "z2", "w", "ctl_kind", "Kx", "Cc",
-          "x_op", "i_index", "cs")
+          "noise", "rc", "est_kind", "Ad", "Bd", "cd", "Ce", "L", "xh", "ework", "proj", "F",
+          "G", "H", "h", "Lr", "Tinv", "A11", "A12", "B1", "c1", "z2", "w", "rs", "ctl_kind",
+          "Kx", "Cc", "x_op", "i_index", "prm", "ls")
 
 
 def run_setup(setup: Setup, trace_path=None,

@@ -29,6 +29,8 @@ import scipy.linalg
 
 from ibev_msgs_py.linear_model import LinearModel, rigid_directions, zoh
 
+from ibev_estimator import kernels
+
 
 def van_loan_q(A: np.ndarray, G: np.ndarray, q_psd: float, dt_s: float) -> np.ndarray:
     """``Q_d = int_0^dt e^{As} G q G^T e^{A^T s} ds`` for a scalar-PSD input ``G`` (n,)."""
@@ -137,7 +139,8 @@ class Estimator(ABC):
         if x0.shape != (model.n_states,):
             raise ValueError(f"x0: shape {x0.shape}, expected ({model.n_states},)")
         self.x0 = x0.copy()
-        self.x = x0.copy()
+        self._x = x0.copy()            # the kernels update it in place
+        self._work = np.empty_like(self._x)
         self._disc_cache = {}
         self.Ad, self.Bd, self.cd = self.discrete(self.dt_s)
 
@@ -148,11 +151,25 @@ class Estimator(ABC):
             if not (key > 0 and np.isfinite(key)):
                 raise ValueError(f"dt_s: {dt_s} s, accepted > 0")
             m = self.model
-            self._disc_cache[key] = zoh(m.A, m.B, m.c_abs, key)  # absolute states
+            # absolute states; contiguous copies, as the kernels read them
+            self._disc_cache[key] = tuple(np.ascontiguousarray(a)
+                                          for a in zoh(m.A, m.B, m.c_abs, key))
         return self._disc_cache[key]
 
+    @property
+    def x(self) -> np.ndarray:
+        """Current estimate (a copy: the estimator keeps updating its own array)."""
+        return self._x.copy()
+
+    @x.setter
+    def x(self, value) -> None:
+        value = np.asarray(value, dtype=float).reshape(-1)
+        if value.shape != self._x.shape:
+            raise ValueError(f"x: shape {value.shape}, expected {self._x.shape}")
+        self._x[:] = value
+
     def reset(self, x0: Optional[Sequence[float]] = None) -> None:
-        self.x = (self.x0 if x0 is None else np.asarray(x0, dtype=float)).copy()
+        self.x = self.x0 if x0 is None else x0
 
     @abstractmethod
     def predict(self, u: float, dt_s: Optional[float] = None) -> None:
@@ -187,13 +204,13 @@ class OutputInjectionEstimator(Estimator):
 
     def predict(self, u: float, dt_s: Optional[float] = None) -> None:
         Ad, Bd, cd = self.discrete(self.dt_s if dt_s is None else dt_s)
-        self.x = Ad @ self.x + Bd * float(u) + cd
+        kernels.linear_predict(self._x, Ad, Bd, cd, float(u), self._work)
         self._post = False
 
     def update(self, y: Optional[float]) -> None:
         if y is None:
             return
-        self.x = self.x + self.L * (float(y) - float(np.dot(self.C, self.x)))
+        kernels.linear_update(self._x, self.L, self.C, float(y))
         self._post = True
 
     @property
@@ -216,7 +233,7 @@ class PassThrough(Estimator):
 
     def predict(self, u: float, dt_s: Optional[float] = None) -> None:
         Ad, Bd, cd = self.discrete(self.dt_s if dt_s is None else dt_s)
-        self.x = Ad @ self.x + Bd * float(u) + cd
+        kernels.linear_predict(self._x, Ad, Bd, cd, float(u), self._work)
 
     def update(self, y) -> None:
         if y is None:

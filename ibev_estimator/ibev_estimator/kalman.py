@@ -69,7 +69,8 @@ def discrete_noise(model: LinearModel, Ad: np.ndarray, dt_s: float, r_ww: float,
 class StationaryKalman(OutputInjectionEstimator):
     """Discrete stationary Kalman filter (constant gain from the DARE).
 
-    Per-step equations (a fused loop must reproduce them in this order)::
+    Per-step equations (:func:`ibev_estimator.kernels.linear_predict` and
+    :func:`~ibev_estimator.kernels.linear_update`, which the fused loop calls too)::
 
         predict(u):  x = Ad @ x + Bd * u + cd
         update(y):   x = x + L * (y - float(np.dot(C, x)))      # None: no change

@@ -20,6 +20,7 @@ import scipy.signal
 
 from ibev_msgs_py.linear_model import LinearModel
 
+from ibev_estimator import kernels
 from ibev_estimator.base import Estimator, OutputInjectionEstimator, estimation_basis
 from ibev_estimator.kalman import discrete_noise
 
@@ -250,12 +251,9 @@ class ReducedOrderLuenberger(Estimator):
         self.Lr, self.unobservable = place_observer(self.A22, self.A12.reshape(-1), z)
         self._set_loop()
         self.poles_discrete = np.linalg.eigvals(self.F)
-        zx = T @ self.x
-        self.y_last = float(zx[0])
-        self.z2 = zx[1:].copy()
+        self.rs = np.zeros(kernels.N_REDUCED)  # y_last, predicted, y_pred
+        self._init_observer()
         self._w = self.z2.copy()
-        self._y_pred = self.y_last
-        self._predicted = False
         self.gain_full = self.Tinv @ np.concatenate([[1.0], self.Lr])
 
     def _build(self, dt_s: float) -> None:
@@ -275,38 +273,51 @@ class ReducedOrderLuenberger(Estimator):
         self.H = self.B2 - Lr * self.B1
         self.h = self.c2 - Lr * self.c1
 
+    def _init_observer(self) -> None:
+        zx = self.T @ self._x
+        self.z2 = np.ascontiguousarray(zx[1:])
+        self.rs[:] = 0.0
+        self.rs[kernels.Reduced.Y_LAST] = zx[0]
+        self.rs[kernels.Reduced.Y_PRED] = zx[0]
+
+    @property
+    def y_last(self) -> float:
+        """The output the estimate holds (last measurement, or prediction without one)."""
+        return float(self.rs[kernels.Reduced.Y_LAST])
+
+    @property
+    def predicted(self) -> bool:
+        """True between :meth:`predict` and :meth:`update`."""
+        return bool(self.rs[kernels.Reduced.PREDICTED])
+
+    @property
+    def w(self) -> np.ndarray:
+        """Predicted observer state before the measurement correction (``F z2 + ...``)."""
+        return self._w
+
     def reset(self, x0: Optional[Sequence[float]] = None) -> None:
         super().reset(x0)
-        zx = self.T @ self.x
-        self.y_last = float(zx[0])
-        self.z2 = zx[1:].copy()
-        self._predicted = False
+        self._init_observer()
 
     def predict(self, u: float, dt_s: Optional[float] = None) -> None:
         if dt_s is not None and dt_s != self.dt_s:
             self._build(dt_s)
             self._set_loop()
-        u = float(u)
-        self._w = self.F @ self.z2 + self.G * self.y_last + self.H * u + self.h
-        self._y_pred = self.A11 * self.y_last + float(self.A12 @ self.z2) + self.B1 * u + self.c1
+        kernels.reduced_predict(float(u), self.F, self.G, self.H, self.h, self.A11, self.A12,
+                                self.B1, self.c1, self.z2, self._w, self.rs)
         if dt_s is not None and dt_s != self.dt_s:
             self._build(self.dt_s)
             self._set_loop()
-        self._predicted = True
         # until update() arrives, the estimate is the open-loop prediction
-        self.x = self.Tinv @ np.concatenate([[self._y_pred], self._w + self.Lr * self._y_pred])
+        y_pred = float(self.rs[kernels.Reduced.Y_PRED])
+        kernels.reduced_estimate(self.Tinv, y_pred, self._w + self.Lr * y_pred, self._x)
 
     def update(self, y: Optional[float]) -> None:
-        if not self._predicted:      # first sample (k = 0): only take the measurement
-            if y is not None:
-                self.y_last = float(y)
-            self.x = self.Tinv @ np.concatenate([[self.y_last], self.z2])
-            return
-        yy = self._y_pred if y is None else float(y)
-        self.z2 = self._w + self.Lr * yy
-        self.y_last = yy
-        self._predicted = False
-        self.x = self.Tinv @ np.concatenate([[yy], self.z2])
+        have = y is not None
+        kernels.reduced_update(float(y) if have else 0.0, have, self.Lr, self.z2, self._w,
+                               self.rs)
+        kernels.reduced_estimate(self.Tinv, float(self.rs[kernels.Reduced.Y_LAST]), self.z2,
+                                 self._x)
 
     @property
     def variances(self) -> np.ndarray:

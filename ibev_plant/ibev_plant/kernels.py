@@ -32,26 +32,11 @@ so every energy integral is the exact quadrature of the integrated trajectory.
 from __future__ import annotations
 
 import math
-import os
 from enum import IntEnum
 
 import numpy as np
 
-try:  # numba is optional: same code, compiled or not
-    if os.environ.get("IBEV_NO_NUMBA", "") == "1":
-        raise ImportError("disabled by IBEV_NO_NUMBA=1")
-    import numba
-
-    HAVE_NUMBA = True
-
-    def _jit(fn):
-        return numba.njit(cache=True, fastmath=False)(fn)
-
-except ImportError:  # pragma: no cover - exercised by the fallback test in a subprocess
-    HAVE_NUMBA = False
-
-    def _jit(fn):
-        return fn
+from ibev_msgs_py.jit import HAVE_NUMBA, jit as _jit  # noqa: F401 (HAVE_NUMBA re-exported)
 
 
 class ModelId(IntEnum):

@@ -1,0 +1,144 @@
+"""The control laws, once, as kernels on flat arrays (numba-compiled when available).
+
+:class:`ibev_controller.lqi.LqiController`, :class:`ibev_controller.pi.PiController` and the
+fused offline loop (``ibev_energy.fastloop``) all call these functions, so a ROS run, the
+reference engine and the fast engine compute the same command from the same numbers.
+
+Layout: a law's constants are a float64 vector indexed by :class:`Lqi` or :class:`Pi`, its
+state a float64 vector indexed by :class:`Law` (updated in place); the command is returned.
+"""
+
+from __future__ import annotations
+
+import math
+from enum import IntEnum
+
+import numpy as np
+
+from ibev_msgs_py.jit import jit
+
+
+class Lqi(IntEnum):
+    """Constants of :func:`lqi_step`."""
+
+    U_OP = 0        # duty at the operating point
+    K_I = 1         # integrator gain (of the law that runs)
+    U_MIN = 2       # duty limits
+    U_MAX = 3
+    DT = 4          # integration period, s
+    I_HI = 5        # current-limit trips of the anti-windup, A (+-inf: none)
+    I_LO = 6
+    BUMPLESS = 7    # 1: the first step sets the integrator so that u = U_START
+    U_START = 8
+
+
+class Pi(IntEnum):
+    """Constants of :func:`pi_law`."""
+
+    K_P = 0
+    K_I = 1
+    U_MIN = 2
+    U_MAX = 3
+    DT = 4
+    I_HI = 5
+    I_LO = 6
+
+
+class Law(IntEnum):
+    """State of either law."""
+
+    XI = 0          # integrator
+    STARTED = 1     # 1 after the first step
+    SAT = 2         # 1 if the last command was clipped
+    V = 3           # last unsaturated command
+
+
+N_LQI = len(Lqi)
+N_PI = len(Pi)
+N_LAW = len(Law)
+
+
+def new_state(integrator: float = 0.0) -> np.ndarray:
+    """A law state vector: integrator set, not started."""
+    st = np.zeros(N_LAW)
+    st[Law.XI] = integrator
+    return st
+
+
+@jit
+def dot(a, b):
+    """``sum a[i] b[i]`` in index order (the one summation order of every law)."""
+    s = 0.0
+    for i in range(a.size):
+        s += a[i] * b[i]
+    return s
+
+
+@jit
+def lqi_step(xh, r, Kx, C, x_op, i_index, prm, st):
+    """One period of the discrete LQI law; returns the duty, updates ``st``.
+
+    ``v = u_op - K_x (x_hat - x_op) - K_i x_i``, clipped to [u_min, u_max]. Conditional
+    integration: ``x_i += dt (r - C x_hat)`` unless the command is clipped and the error
+    pushes further out, or the motor current ``x_hat[i_index]`` (``i_index < 0``: none) is at
+    a trip and the integrator pushes further into it. The first call of a bumpless law sets
+    ``x_i`` so that ``v = u_start`` exactly.
+    """
+    kdx = 0.0
+    for i in range(xh.size):
+        kdx += Kx[i] * (xh[i] - x_op[i])
+    e = r - dot(C, xh)
+    ki = prm[Lqi.K_I]
+    first = False
+    if st[Law.STARTED] == 0.0:
+        if prm[Lqi.BUMPLESS] != 0.0 and ki != 0.0:
+            st[Law.XI] = (prm[Lqi.U_OP] - kdx - prm[Lqi.U_START]) / ki
+            first = True
+        st[Law.STARTED] = 1.0
+    v = prm[Lqi.U_OP] - kdx - ki * st[Law.XI]
+    if first:
+        v = prm[Lqi.U_START]   # exact: the line above equals it only up to round-off
+    u = min(max(v, prm[Lqi.U_MIN]), prm[Lqi.U_MAX])
+    sat = u != v
+    ok = ((not sat) or (v > prm[Lqi.U_MAX] and ki * e > 0)
+          or (v < prm[Lqi.U_MIN] and ki * e < 0))
+    if i_index >= 0:
+        i_m = xh[i_index]
+        if i_m >= prm[Lqi.I_HI] and -ki * e > 0:
+            ok = False
+        if i_m <= prm[Lqi.I_LO] and -ki * e < 0:
+            ok = False
+    if ok:
+        st[Law.XI] = st[Law.XI] + prm[Lqi.DT] * e
+    st[Law.SAT] = 1.0 if sat else 0.0
+    st[Law.V] = v
+    return u
+
+
+@jit
+def pi_law(y, r, i_m, prm, st):
+    """One period of the PI law on the output ``y``; ``i_m`` the motor current (NaN: not
+    known, no current condition). Same anti-windup rules as :func:`lqi_step`."""
+    e = r - y
+    ki = prm[Pi.K_I]
+    v = prm[Pi.K_P] * e + ki * st[Law.XI]
+    u = min(max(v, prm[Pi.U_MIN]), prm[Pi.U_MAX])
+    sat = u != v
+    ok = (not sat) or (v > prm[Pi.U_MAX] and ki * e < 0) or (v < prm[Pi.U_MIN] and ki * e > 0)
+    if i_m >= prm[Pi.I_HI] and ki * e > 0:
+        ok = False
+    if i_m <= prm[Pi.I_LO] and ki * e < 0:
+        ok = False
+    if ok:
+        st[Law.XI] = st[Law.XI] + prm[Pi.DT] * e
+    st[Law.STARTED] = 1.0
+    st[Law.SAT] = 1.0 if sat else 0.0
+    st[Law.V] = v
+    return u
+
+
+@jit
+def pi_step(xh, r, C, i_index, prm, st):
+    """:func:`pi_law` on an estimated state: ``y = C x_hat``, current ``x_hat[i_index]``."""
+    i_m = xh[i_index] if i_index >= 0 else math.nan
+    return pi_law(dot(C, xh), r, i_m, prm, st)
