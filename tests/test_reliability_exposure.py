@@ -38,6 +38,7 @@ PATH_PARAMS = {
     ("energy_monitor", "run_dir"): "write: the run directory itself (must exist)",
     ("energy_monitor", "bag_name"): "write: a plain name inside run_dir",
     ("energy_monitor", "report_name"): "write: a plain name inside run_dir",
+    ("energy_monitor", "progress_name"): "write: a plain name inside run_dir",
 }
 #: Matched by the heuristics below but not paths (names); listed so that the test stays strict.
 NOT_PATHS = {
@@ -169,7 +170,7 @@ def test_the_suite_never_runs_on_the_default_domain():
 # ------------------------------------------------------------------ paths
 
 
-@pytest.mark.parametrize("field", ["bag_name", "report_name"])
+@pytest.mark.parametrize("field", ["bag_name", "report_name", "progress_name"])
 @pytest.mark.parametrize("value", ["../x", "/tmp/x", "a/b", "..", ".", "", "a\\b"])
 def test_monitor_names_cannot_leave_the_run_directory(tmp_path, field, value):
     from ibev_energy.monitor_node import MonitorNodeParams
