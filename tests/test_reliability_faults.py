@@ -454,11 +454,13 @@ def assert_counts_match_report(run, rep, safe_step):
     assert 0 < last < N_STEPS - 1 and rep["steps_planned"] == N_STEPS
     assert rep["progress_frac"] == pytest.approx((last + 1) / N_STEPS)
     assert counts["/control/command"] == rep["steps"] == last + 1
-    if safe_step:  # the loop stood still: the plant published step last+1, then coasted it
-        # (+1 when the killed node's final message reached the plant but not the recorder:
-        # its last command, or the estimate behind it, then is not in the bag)
+    if safe_step:  # the loop stood still: the plant published step last+1, then coasted it.
+        # A SIGKILLed writer's final sample reaches each reader or not, independently:
+        # +1 when its last command (or the estimate behind it) reached the plant but not the
+        # recorder, -1 when it reached the recorder but not the plant (the plant then
+        # coasted the step that command answered)
         assert counts["/plant/joint_states"] == counts["/plant/energy"]
-        assert counts["/plant/energy"] - last in (2, 3), (counts, last)
+        assert counts["/plant/energy"] - last in (1, 2, 3), (counts, last)
     else:  # stopped anywhere in a step: the plant may or may not have gone on to last+1
         assert last + 1 <= counts["/plant/joint_states"] <= last + 2
         assert last <= counts["/plant/energy"] <= last + 1  # energy of step k: t_{k+1}
@@ -479,8 +481,9 @@ def assert_watchdog_fault(run, rc, killed):
     assert faults[killed]["pid"] == run.pids()[killed]
     assert faults["plant"]["exit_status"] == 3 and "safe command" in faults["plant"]["detail"]
     last = rep["last_step"]
-    # the step integrated with coast (one later if the last command missed the recorder)
-    assert faults["plant"]["step_reached"] - last in (1, 2)
+    # the step integrated with coast: last + 1; one later if the killed node's last command
+    # missed the recorder, one earlier if it reached the recorder but not the plant
+    assert faults["plant"]["step_reached"] - last in (0, 1, 2)
     assert faults["plant"]["step_reached"] == bag_counts(run.out)["/plant/energy"] - 1
     assert f"{killed} (pid {run.pids()[killed]}) killed by SIGKILL" in rep["incomplete_reason"]
     assert_counts_match_report(run, rep, safe_step=True)
