@@ -1,8 +1,13 @@
 """Parameter sets of the plant: frozen, validated dataclasses loaded from tagged YAML.
 
-Every YAML value is written as ``{value: ..., tag: printed|derived|assumed, source|reason: ...}``
-so each number says where it came from; ``assumed`` values must carry a ``reason``. The
-canonical files are package data (``ibev_plant/data/molina_itb3_{liion,leadacid}.yaml``).
+Every YAML value is written as
+``{value: ..., tag: printed|derived|assumed|fitted, source|reason: ...}`` so each number says
+where it came from; ``assumed`` values must carry a ``reason``, the others a ``source``.
+``fitted`` values come from the least-squares fit of :mod:`ibev_plant.fit` to the paper's
+printed matrices; their ``source`` names the printed features that determine them and an
+optional ``residual`` says how well those features are met. The canonical files are package
+data: ``ibev_plant/data/molina_itb3_{liion,leadacid}.yaml`` (the default everywhere) and
+``ibev_plant/data/paper_fit_{liion,leadacid}.yaml`` (:func:`named_params`).
 
 Validation happens in ``__post_init__``: every error names the section and field, the value
 and the accepted range (or accepted names).
@@ -23,7 +28,9 @@ from ibev_msgs_py.catalogue import BATTERY_KINDS
 from . import kernels as K
 
 DATA_DIR = Path(__file__).resolve().parent / "data"
-TAGS = ("printed", "derived", "assumed")
+TAGS = ("printed", "derived", "assumed", "fitted")
+#: Tags whose entries must name a ``source`` (``assumed`` names a ``reason`` instead).
+SOURCED_TAGS = ("printed", "derived", "fitted")
 INVERTER_MODELS = ("power_balance", "paper_17")
 
 
@@ -106,7 +113,9 @@ class FlexibleShaftParams:
 class VehicleParams:
     """Longitudinal vehicle and road (Appendix A) and the friction brake."""
 
-    m_v_kg: float = _rng(50.0, 5e4, "kg")
+    # down to 1 kg: the set fitted to the printed matrices is a low-inertia drive of about
+    # 20 kg equivalent mass (MODELS.md, "Second parameter set")
+    m_v_kg: float = _rng(1.0, 5e4, "kg")
     r_w_m: float = _rng(0.05, 2.0, "m")
     c_d: float = _rng(0.05, 2.0, "1")
     a_f_m2: float = _rng(0.1, 20.0, "m^2")
@@ -255,14 +264,14 @@ def _unpack_tagged(section: str, name: str, entry: Any, tags: Dict[str, str],
                    notes: Dict[str, str]) -> Any:
     key = f"{section}.{name}"
     if not isinstance(entry, Mapping) or "value" not in entry:
-        raise ValueError(f"{key}: expected a mapping {{value: ..., tag: printed|derived|assumed}},"
+        raise ValueError(f"{key}: expected a mapping {{value: ..., tag: {'|'.join(TAGS)}}},"
                          f" got {entry!r}")
     tag = entry.get("tag")
     if tag not in TAGS:
         raise ValueError(f"{key}.tag = {tag!r}; accepted: {', '.join(TAGS)}")
     if tag == "assumed" and not str(entry.get("reason", "")).strip():
         raise ValueError(f"{key}: tag 'assumed' requires a 'reason'")
-    if tag in ("printed", "derived") and not str(entry.get("source", "")).strip():
+    if tag in SOURCED_TAGS and not str(entry.get("source", "")).strip():
         raise ValueError(f"{key}: tag {tag!r} requires a 'source'")
     tags[key] = tag
     notes[key] = str(entry.get("reason") or entry.get("source"))
@@ -335,6 +344,23 @@ def default_params(kind: str = "liion") -> PlantParams:
     if kind not in BATTERY_KINDS:
         raise ValueError(f"default_params: kind = {kind!r}; accepted: {', '.join(BATTERY_KINDS)}")
     return load_params(DATA_DIR / f"molina_itb3_{kind}.yaml")
+
+
+def named_params(name: str) -> PlantParams:
+    """A parameter set of the package data by its file stem, e.g. ``"paper_fit_liion"``.
+
+    The accepted names are the ``*.yaml`` files of :data:`DATA_DIR` (the molina sets of
+    :func:`default_params` and the paper-fit sets of :mod:`ibev_plant.fit`).
+    """
+    names = available_params()
+    if name not in names:
+        raise ValueError(f"named_params: name = {name!r}; accepted: {', '.join(names)}")
+    return load_params(DATA_DIR / f"{name}.yaml")
+
+
+def available_params() -> Tuple[str, ...]:
+    """The names :func:`named_params` accepts (sorted file stems of the package data)."""
+    return tuple(sorted(p.stem for p in DATA_DIR.glob("*.yaml")))
 
 
 def with_overrides(params: PlantParams, **sections: Mapping[str, Any]) -> PlantParams:

@@ -59,7 +59,7 @@ def test_missing_field_is_named():
 
 @pytest.mark.parametrize("section,name,value,pattern", [
     ("motor", "l_m_h", 5.0, r"motor\.l_m_h = 5\.0 is outside the accepted range \[1e-06, 1\.0\] H"),
-    ("vehicle", "m_v_kg", -3.0, r"vehicle\.m_v_kg = -3\.0 is outside the accepted range \[50\.0, 50000\.0\] kg"),
+    ("vehicle", "m_v_kg", -3.0, r"vehicle\.m_v_kg = -3\.0 is outside the accepted range \[1\.0, 50000\.0\] kg"),
     ("battery", "soc_initial_frac", 1.5, r"battery\.soc_initial_frac = 1\.5 is outside .*\[0\.0, 1\.0\] 1"),
     ("gear", "n_t", "four", r"gear\.n_t: expected a number in \[0\.1, 50\.0\]"),
 ])
