@@ -10,7 +10,7 @@ setup(
         ("share/ament_index/resource_index/packages", ["resource/" + package_name]),
         ("share/" + package_name, ["package.xml"]),
     ],
-    package_data={package_name: ["data/*.yaml"]},
+    package_data={package_name: ["data/*.yaml", "data/*.json", "data/*.md"]},
     install_requires=["setuptools"],
     zip_safe=True,
     maintainer="ibev developers",
@@ -22,6 +22,7 @@ setup(
         "console_scripts": [
             "plant = ibev_plant.node:main",
             "ibev-linearize = ibev_plant.cli:main",
+            "ibev-fit = ibev_plant.fit:main",
         ],
     },
 )
