@@ -359,7 +359,8 @@ def feature_catalogue() -> Tuple[Feature, ...]:
                     "per unit of the IMK input; as IMT-1, reported only"))
     add(Feature("IMK-3 i_m op", "IMK-3", "op", (1,), "op_current",
                 "equilibrium current at V_m = 24 V"))
-    add(Feature("IMK-3 V_c1 op", "IMK-3", "op", (7,), "op_battery", "R_t1 i_b (0.12 vs IMK-1's 0.15)"))
+    add(Feature("IMK-3 V_c1 op", "IMK-3", "op", (7,), "op_battery",
+                "R_t1 i_b (0.12 vs IMK-1's 0.15)"))
     add(Feature("IMK-3 V_c2 op", "IMK-3", "op", (8,), "op_battery", "R_t2 i_b"))
     add(Feature("IMK-3 omega_m op", "IMK-3", "op", (0,), None, "1751, rescaled; reported only"))
     add(Feature("IMK-4 i_m op", "IMK-4", "op", (1,), "op_current",
@@ -616,9 +617,12 @@ class _Problem:
         return jm
 
 
-def fit_parameters(features: Sequence[Feature] = None, free: Sequence[FreeParam] = None,
-                   weights: Mapping[str, float] = None, base: Tuple[PlantParams, PlantParams] = None,
-                   start: Mapping[str, float] = None, max_nfev: int = 200) -> FitResult:
+def fit_parameters(features: Optional[Sequence[Feature]] = None,
+                   free: Optional[Sequence[FreeParam]] = None,
+                   weights: Optional[Mapping[str, float]] = None,
+                   base: Optional[Tuple[PlantParams, PlantParams]] = None,
+                   start: Optional[Mapping[str, float]] = None,
+                   max_nfev: int = 200) -> FitResult:
     """Weighted least squares of the scale-free printed features over ``free``.
 
     Parameters

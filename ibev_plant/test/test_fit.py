@@ -129,7 +129,8 @@ def test_flexible_substep_resolves_the_fastest_mode(report, sets):
     li, la = sets
     h = li.integration.substep_flexible_s
     assert h == la.integration.substep_flexible_s == report["substep_flexible_s"]
-    fastest = max(float(np.max(np.abs(np.linalg.eigvals(linearize(m, p, report["op_speed_kmh"]).A))))
+    speed = report["op_speed_kmh"]
+    fastest = max(float(np.max(np.abs(np.linalg.eigvals(linearize(m, p, speed).A))))
                   for m, p in (("SMK-2", li), ("IMK-3", li), ("IMK-4", la)))
     assert fastest == pytest.approx(report["flexible_fastest_mode_per_s"], rel=1e-6)
     assert h * fastest <= 1.0
