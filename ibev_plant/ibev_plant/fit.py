@@ -766,8 +766,6 @@ _OVERRIDES: Dict[str, Dict[str, Any]] = {
                             "accepted value (MODELS.md)"),
     "vehicle.t_brake_max_nm": _assumed(50.0, "friction brake at the wheels, about 0.7 g for "
                                        "the fitted equivalent mass"),
-    "integration.substep_rigid_s": _assumed(0.01, "RK4 sub-step; the fastest rigid mode of "
-                                            "the fitted set is below 15 1/s (h*|lambda| < 0.2)"),
 }
 
 
@@ -806,8 +804,9 @@ def _fmt_residual(name: str, result: FitResult, table: Mapping[str, dict], n: in
     """Residual text of a fitted value: printed vs fitted for the features determining it."""
     parts = []
     for key, _ in list(result.determined_by.get(name, []))[:n]:
-        rows = [table[key]] if key in table else [r for k, r in table.items()
-                                                  if k.startswith(key + " ")]
+        # an eig feature's rows are "<key> 1", "<key> 2", ... ("<key> slow k" is another one)
+        rows = [table[key]] if key in table else [
+            r for k, r in table.items() if k.startswith(key + " ") and k[len(key) + 1:].isdigit()]
         if not rows:
             continue
         if len(rows) == 1:
@@ -837,7 +836,8 @@ def _fmt_pr_fit(row: Mapping[str, Any]) -> str:
 
 
 def build_docs(result: FitResult, table_rows: Sequence[Mapping[str, Any]],
-               substep_flexible_s: float, max_flex_eig: float) -> Dict[str, Dict[str, Any]]:
+               substep_flexible_s: float, max_flex_eig: float,
+               max_rigid_eig: float) -> Dict[str, Dict[str, Any]]:
     """The two YAML documents: template values, fitted values tagged ``fitted``."""
     table = {r["key"]: r for r in table_rows}
     docs = {}
@@ -863,6 +863,13 @@ def build_docs(result: FitResult, table_rows: Sequence[Mapping[str, Any]],
                 doc["battery"][fp.field] = entry
             else:
                 doc[fp.section][fp.field] = entry
+        h_rig = 0.01
+        tau_cl = float(doc["motor"]["tau_current_loop_s"]["value"])
+        doc["integration"]["substep_rigid_s"] = _assumed(
+            h_rig,
+            f"RK4 sub-step with h*|lambda| = {h_rig * max_rigid_eig:.2f} for the fastest mode "
+            f"of the fitted rigid models ({max_rigid_eig:.1f} 1/s); the current limiter's "
+            f"1/tau = {1.0 / tau_cl:.0f} 1/s gives {h_rig / tau_cl:.2f}")
         doc["integration"]["substep_flexible_s"] = _assumed(
             substep_flexible_s,
             f"RK4 sub-step with h*|lambda| = {substep_flexible_s * max_flex_eig:.2f} for the "
@@ -967,8 +974,9 @@ def feature_table(li: PlantParams, la: PlantParams, weights: Mapping[str, float]
     return rows
 
 
-def _flex_fastest(li: PlantParams, la: PlantParams, speed_kmh: float) -> float:
-    sys_ = our_systems(li, la, ("SMK-2", "IMK-3", "IMK-4"), speed_kmh)
+def _fastest(li: PlantParams, la: PlantParams, speed_kmh: float, models: Sequence[str]) -> float:
+    """Largest |eigenvalue| of the linearized ``models``, 1/s."""
+    sys_ = our_systems(li, la, models, speed_kmh)
     return max(float(np.max(np.abs(np.linalg.eigvals(s.A)))) for s in sys_.values())
 
 
@@ -1072,10 +1080,11 @@ def run(out_dir: Path, with_sensitivity: bool = True) -> Dict[str, Any]:
     result = fit_parameters(base=base)
     # provisional table for the source/residual texts, then the files, then the final table
     li0, la0 = apply_values({k: _round(v) for k, v in result.values.items()}, *base)
-    max_eig = _flex_fastest(li0, la0, result.speed_kmh)
+    max_eig = _fastest(li0, la0, result.speed_kmh, ("SMK-2", "IMK-3", "IMK-4"))
+    max_rigid = _fastest(li0, la0, result.speed_kmh, ("SMK-1", "IMK-1", "IMK-2"))
     h_flex = _substep_for(max_eig)
     rows0 = feature_table(li0, la0, result.weights, result.speed_kmh)
-    docs = build_docs(result, rows0, h_flex, max_eig)
+    docs = build_docs(result, rows0, h_flex, max_eig, max_rigid)
     paths = {}
     for name, doc in docs.items():
         path = out_dir / f"{name}.yaml"

@@ -55,7 +55,7 @@ battery:
   r_1_ohm: {value: 0.008038, tag: fitted, source: "weighted least squares (ibev_plant.fit) to the printed features; d ln(value)/d ln(printed): IMK-2 a55 -0.99, IMK-2 a25*a52 +0.99, SMT-1 C_T*B -0.28, SMT-2 C_T*B -0.28", residual: "IMK-2 a55: printed -0.000981, fitted -0.000981 (ln ratio -0.000); IMK-2 a25*a52: printed -0.000348, fitted -0.000348 (ln ratio -0.000); SMT-1 C_T*B: printed 22.94, fitted 28.33 (ln ratio +0.211); SMT-2 C_T*B: printed 22.94, fitted 28.33 (ln ratio +0.211)"}
   c_1_f: {value: 126819.0, tag: fitted, source: "weighted least squares (ibev_plant.fit) to the printed features; d ln(value)/d ln(printed): IMK-2 a25*a52 -0.99, SMT-1 C_T*B +0.28, SMT-2 C_T*B +0.28", residual: "IMK-2 a25*a52: printed -0.000348, fitted -0.000348 (ln ratio -0.000); SMT-1 C_T*B: printed 22.94, fitted 28.33 (ln ratio +0.211); SMT-2 C_T*B: printed 22.94, fitted 28.33 (ln ratio +0.211)"}
   c_theta_j_per_k: {value: 14400.0, tag: assumed, reason: "electrolyte thermal capacitance, 400 J/K per cell x 36"}
-  r_theta_k_per_w: {value: 0.000210442, tag: fitted, source: "weighted least squares (ibev_plant.fit) to the printed features; d ln(value)/d ln(printed): IMK-2 a33 -0.80, IMK-2 eig +0.20", residual: "IMK-2 a33: printed -0.33, fitted -0.33 (ln ratio -0.000); IMK-2 eig: 5 eigenvalues, largest rel. distance 0.472"}
+  r_theta_k_per_w: {value: 0.000210442, tag: fitted, source: "weighted least squares (ibev_plant.fit) to the printed features; d ln(value)/d ln(printed): IMK-2 a33 -0.80, IMK-2 eig +0.20", residual: "IMK-2 a33: printed -0.33, fitted -0.33 (ln ratio -0.000); IMK-2 eig: 3 eigenvalues, largest rel. distance 0.124"}
   theta_ambient_c: {value: 25.0, tag: assumed, reason: "ambient temperature"}
   soc_initial_frac: {value: 1.0, tag: assumed, reason: "start full, as the lithium-ion set"}
   charge:
@@ -65,5 +65,5 @@ battery:
     soc_charge_max_frac: {value: 1.0, tag: assumed, reason: "no charge at full"}
     soc_taper_frac: {value: 0.01, tag: assumed, reason: "charge limit tapers to zero over the last 1 % of SOC"}
 integration:
-  substep_rigid_s: {value: 0.01, tag: assumed, reason: "RK4 sub-step; the fastest rigid mode of the fitted set is below 15 1/s (h*|lambda| < 0.2)"}
+  substep_rigid_s: {value: 0.01, tag: assumed, reason: "RK4 sub-step with h*|lambda| = 0.06 for the fastest mode of the fitted rigid models (5.7 1/s); the current limiter's 1/tau = 50 1/s gives 0.50"}
   substep_flexible_s: {value: 0.005, tag: assumed, reason: "RK4 sub-step with h*|lambda| = 0.95 for the fastest mode of the fitted flexible models (190 1/s)"}

@@ -63,5 +63,5 @@ battery:
     soc_charge_max_frac: {value: 1.0, tag: assumed, reason: "no charge at full"}
     soc_taper_frac: {value: 0.01, tag: assumed, reason: "charge limit tapers to zero over the last 1 % of SOC"}
 integration:
-  substep_rigid_s: {value: 0.01, tag: assumed, reason: "RK4 sub-step; the fastest rigid mode of the fitted set is below 15 1/s (h*|lambda| < 0.2)"}
+  substep_rigid_s: {value: 0.01, tag: assumed, reason: "RK4 sub-step with h*|lambda| = 0.06 for the fastest mode of the fitted rigid models (5.7 1/s); the current limiter's 1/tau = 50 1/s gives 0.50"}
   substep_flexible_s: {value: 0.005, tag: assumed, reason: "RK4 sub-step with h*|lambda| = 0.95 for the fastest mode of the fitted flexible models (190 1/s)"}
