@@ -32,6 +32,17 @@ class Lqi(IntEnum):
     U_START = 8
 
 
+class LqiFf(IntEnum):
+    """Constants of :func:`lqi_ff_step` (after those of :class:`Lqi`)."""
+
+    N_U = 9         # steady-state duty per output unit of reference (deviation form)
+    U_1 = 10        # duty per unit of reference rate (ramp feedforward)
+    R_OP = 11       # output at the operating point
+    I_FF_MAX = 12   # motoring current the feedforward may ask for, A
+    K_B = 13        # tracking gain of the anti-windup (1: one step)
+    Y_STAND = 14    # |output| below which a vehicle with zero reference stands
+
+
 class Pi(IntEnum):
     """Constants of :func:`pi_law`."""
 
@@ -51,9 +62,11 @@ class Law(IntEnum):
     STARTED = 1     # 1 after the first step
     SAT = 2         # 1 if the last command was clipped
     V = 3           # last unsaturated command
+    R_PREV = 4      # last reference (for its rate)
 
 
 N_LQI = len(Lqi)
+N_LQI_FF = len(Lqi) + len(LqiFf)
 N_PI = len(Pi)
 N_LAW = len(Law)
 
@@ -110,6 +123,61 @@ def lqi_step(xh, r, Kx, C, x_op, i_index, prm, st):
             ok = False
     if ok:
         st[Law.XI] = st[Law.XI] + prm[Lqi.DT] * e
+    st[Law.SAT] = 1.0 if sat else 0.0
+    st[Law.V] = v
+    return u
+
+
+@jit
+def lqi_ff_step(xh, r, u_a, Kx, C, x_op, Nx, x1, i_index, prm, st):
+    """One period of the LQI with reference feedforward and tracking anti-windup.
+
+    The reference ``r`` and its rate (backward difference of successive calls) give the
+    state and duty the linear model needs to follow them, ``x_r = x_op + N_x dr + x_1 rdot``
+    and ``u_r = u_op + N_u dr + u_1 rdot`` (``dr = r - r_op``); the rate is cut so that the
+    feedforward current ``x_r[i_index]`` stays within the drive's motoring limit. The law is
+    ``v = u_r - K_x (x_hat - x_r) - K_i x_i``, clipped to [u_min, u_max].
+
+    Anti-windup: ``u_a`` is the duty the drive applied for the previous command (NaN: not
+    known). Where the drive gave less than asked while motoring, or the vehicle stands, the
+    integrator is moved by ``k_b`` of the gap so that the command returns to what the drive
+    can do (back-calculation on the applied duty: no switching, so no limit cycle). At the
+    duty limits it integrates only back inwards. A vehicle with zero reference that stands
+    is held at zero duty (the integrator is set so that ``v = 0``), never driven backwards.
+    """
+    dt = prm[Lqi.DT]
+    ki = prm[Lqi.K_I]
+    started = st[Law.STARTED] != 0.0
+    rdot = (r - st[Law.R_PREV]) / dt if started else 0.0
+    st[Law.R_PREV] = r
+    dr = r - prm[LqiFf.R_OP]
+    if i_index >= 0 and x1[i_index] > 0.0:
+        i_ss = x_op[i_index] + Nx[i_index] * dr
+        if i_ss + x1[i_index] * rdot > prm[LqiFf.I_FF_MAX]:
+            rdot = (prm[LqiFf.I_FF_MAX] - i_ss) / x1[i_index]
+    kdx = 0.0
+    for i in range(xh.size):
+        kdx += Kx[i] * (xh[i] - x_op[i] - Nx[i] * dr - x1[i] * rdot)
+    u_ref = prm[Lqi.U_OP] + prm[LqiFf.N_U] * dr + prm[LqiFf.U_1] * rdot
+    y = dot(C, xh)
+    e = r - y
+    standing = r == 0.0 and abs(y) < prm[LqiFf.Y_STAND]
+    if not started:
+        if prm[Lqi.BUMPLESS] != 0.0 and ki != 0.0:
+            st[Law.XI] = (u_ref - kdx - prm[Lqi.U_START]) / ki
+        st[Law.STARTED] = 1.0
+    elif ki != 0.0 and u_a == u_a:   # u_a is not NaN
+        gap = st[Law.V] - u_a        # > 0: the drive applied less than the last command
+        if (gap > 0.0 and st[Law.V] > 0.0) or standing:
+            st[Law.XI] = st[Law.XI] + prm[LqiFf.K_B] * gap / ki
+    v = u_ref - kdx - ki * st[Law.XI]
+    if standing and v < 0.0 and ki != 0.0:
+        st[Law.XI] = (u_ref - kdx) / ki
+        v = 0.0
+    u = min(max(v, prm[Lqi.U_MIN]), prm[Lqi.U_MAX])
+    sat = u != v
+    if (not sat) or (v > prm[Lqi.U_MAX] and ki * e > 0) or (v < prm[Lqi.U_MIN] and ki * e < 0):
+        st[Law.XI] = st[Law.XI] + dt * e
     st[Law.SAT] = 1.0 if sat else 0.0
     st[Law.V] = v
     return u

@@ -62,6 +62,7 @@ The continuous design (``K_z``, ``poles``) is always reported; :attr:`LqiDesign.
 from __future__ import annotations
 
 import itertools
+import math
 from dataclasses import dataclass, field
 from typing import Any, Dict, List, Optional, Sequence, Tuple
 
@@ -834,3 +835,94 @@ class LqiController:
         x_hat = np.ascontiguousarray(x_hat, dtype=float)
         return float(kernels.lqi_step(x_hat, float(r), self.K_x, self.C, self.x_op,
                                       self.i_index, self.prm, self.st))
+
+
+@dataclass(frozen=True)
+class FeedforwardGains:
+    """Reference feedforward of a design (deviation form, full state, shape (n,)).
+
+    A constant output reference ``r`` is held by ``x = x_op + N_x (r - r_op)``,
+    ``u = u_op + N_u (r - r_op)``; a ramp adds ``x_1 rdot`` and ``u_1 rdot`` (the state and duty
+    that make the linear model's state follow ``N_x rdot``, with ``C x_1 = 0``).
+    """
+
+    N_x: np.ndarray
+    N_u: float
+    x_1: np.ndarray
+    u_1: float
+    r_op: float
+
+
+def feedforward_gains(design: LqiDesign, lin: LinearModel) -> FeedforwardGains:
+    """:class:`FeedforwardGains` of ``design`` on its model ``lin``, solved in the design's
+    own coordinates (``design.basis``: rigid rotations and pure integrators left out, whose
+    steady state is no equilibrium)."""
+    lin = LinearModel.coerce(lin)
+    T = design.basis
+    A, B, C = T.T @ lin.A @ T, T.T @ lin.B, design.C @ T
+    m = A.shape[0]
+    M = np.zeros((m + 1, m + 1))
+    M[:m, :m], M[:m, m], M[m, :m] = A, B, C
+    try:
+        s0 = np.linalg.solve(M, np.r_[np.zeros(m), 1.0])
+        s1 = np.linalg.solve(M, np.r_[s0[:m], 0.0])
+    except np.linalg.LinAlgError:
+        raise ValueError(f"model {design.model!r}: the design model has a zero at s = 0 "
+                         "(no steady state follows the reference); no feedforward") from None
+    return FeedforwardGains(N_x=T @ s0[:m], N_u=float(s0[m]), x_1=T @ s1[:m],
+                            u_1=float(s1[m]), r_op=float(design.C @ design.x_op))
+
+
+class LqiFfController(LqiController):
+    """The LQI law with reference feedforward and tracking anti-windup on the applied duty
+    (:func:`ibev_controller.kernels.lqi_ff_step`), for drive cycles.
+
+    Parameters
+    ----------
+    design : LqiDesign
+    ff : FeedforwardGains
+    i_ff_max_a : float
+        Motoring current the feedforward may ask for (the drive's limit), A.
+    y_stand : float
+        |output| (output units) below which the vehicle counts as standing.
+    k_b : float
+        Tracking gain of the anti-windup per step (1: the command returns to the applied
+        duty within one step).
+    u_min, u_max, dt_s, bumpless, u_start : see :class:`LqiController`.
+    i_state : str
+        Label of the motor-current state (for the feedforward current limit).
+    """
+
+    def __init__(self, design: LqiDesign, ff: FeedforwardGains, i_ff_max_a: float,
+                 y_stand: float, u_min: float = -1.0, u_max: float = 1.0,
+                 dt_s: Optional[float] = None, bumpless: bool = True, u_start: float = 0.0,
+                 k_b: float = 1.0, i_state: str = "i_m_a"):
+        super().__init__(design, u_min=u_min, u_max=u_max, dt_s=dt_s, bumpless=bumpless,
+                         u_start=u_start)
+        if not (i_ff_max_a > 0 and np.isfinite(i_ff_max_a)):
+            raise ValueError(f"i_ff_max_a: {i_ff_max_a} A, accepted a finite current > 0")
+        if not (y_stand >= 0 and np.isfinite(y_stand)):
+            raise ValueError(f"y_stand: {y_stand}, accepted a finite value >= 0")
+        if not 0.0 < k_b <= 1.0:
+            raise ValueError(f"k_b: {k_b}, accepted (0, 1]")
+        #: :meth:`step` takes the applied duty of the last command
+        self.tracks_applied_duty = True
+        self.ff = ff
+        self.N_x = np.ascontiguousarray(ff.N_x, dtype=float)
+        self.x_1 = np.ascontiguousarray(ff.x_1, dtype=float)
+        self.i_index = (list(design.state_names).index(i_state)
+                        if i_state in design.state_names else -1)
+        prm = np.zeros(kernels.N_LQI_FF)
+        prm[:kernels.N_LQI] = self.prm
+        F = kernels.LqiFf
+        prm[[F.N_U, F.U_1, F.R_OP, F.I_FF_MAX, F.K_B, F.Y_STAND]] = (
+            ff.N_u, ff.u_1, ff.r_op, float(i_ff_max_a), float(k_b), float(y_stand))
+        self.prm = prm
+
+    def step(self, x_hat: np.ndarray, r: float, u_applied: float = math.nan) -> float:
+        """One period; ``u_applied``: the duty the drive applied for the last command
+        (NaN: not known, no tracking). Returns the duty."""
+        x_hat = np.ascontiguousarray(x_hat, dtype=float)
+        return float(kernels.lqi_ff_step(x_hat, float(r), float(u_applied), self.K_x, self.C,
+                                         self.x_op, self.N_x, self.x_1, self.i_index,
+                                         self.prm, self.st))

@@ -35,7 +35,7 @@ from typing import Dict, List, Optional, Sequence
 from ibev_msgs_py import catalogue, contract, provenance
 
 NODE_ORDER = ("energy_monitor", "profile", "controller", "estimator", "plant")
-ESTIMATORS = catalogue.RUN_ESTIMATORS
+ESTIMATORS = catalogue.ROS_ESTIMATORS
 MODES = ("processes", "composed")
 #: The plant's flow-control window (``ack_window_steps``) in sim runs with the energy
 #: monitor: half the loop QoS depth, so a reader history never holds more than half full.

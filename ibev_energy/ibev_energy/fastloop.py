@@ -48,13 +48,13 @@ from ibev_energy.runner import (RunResult, RunStats, Scenario, Setup, build, mak
 #: Steps per compiled chunk (progress / trace granularity).
 CHUNK = 20000
 
-EST_NONE, EST_LINEAR, EST_REDUCED = 0, 1, 2
-CTL_LQI, CTL_PI = 0, 1
+EST_NONE, EST_LINEAR, EST_REDUCED, EST_MEASURED_CURRENT = 0, 1, 2, 3
+CTL_LQI, CTL_PI, CTL_LQI_FF = 0, 1, 2
 #: Indices into the statistics vector ``st``.
 ST_SQERR, ST_MAXERR, ST_SATSTEPS = 0, 1, 2
 #: Indices into the run-constants vector ``rc``.
-RC_DT, RC_S2O, RC_NOISE_SD = range(3)
-N_RC = 3
+RC_DT, RC_S2O, RC_NOISE_SD, RC_KC = range(4)
+N_RC = 4
 
 _jit = jit
 
@@ -63,8 +63,8 @@ _jit = jit
 def _chunk(k0, k1, model_id, torque_out, p, n_sub, x, work, sig, up,
            ref_v, ref_g, noise, rc,
            est_kind, Ad, Bd, cd, Ce, L, xh, ework, proj,
-           F, G, H, h, Lr, Tinv, A11, A12, B1, c1, z2, w, rs,
-           ctl_kind, Kx, Cc, x_op, i_index, prm, ls, st, trace, want_trace):
+           F, G, H, h, Lr, Tinv, A11, A12, B1, c1, z2, w, rs, L2, C2, y2, innov,
+           ctl_kind, Kx, Cc, x_op, Nx, x1, i_index, prm, ls, st, trace, want_trace):
     """Steps k0 .. k1-1; every array argument is updated in place (see module docstring)."""
     n = xh.size
     dt = rc[RC_DT]
@@ -80,8 +80,18 @@ def _chunk(k0, k1, model_id, torque_out, p, n_sub, x, work, sig, up,
         if nsd > 0.0:
             y = y + nsd * noise[k - k0]
         speed = sig[K.Sig.SPEED]
+        # the duty the drive applied over [t_{k-1}, t_k] (18), from the sample of step k
+        u_a = math.nan
+        if k > 0 and sig[K.Sig.V_B] > 0.0:
+            u_a = sig[K.Sig.V_M] / (rc[RC_KC] * sig[K.Sig.V_B])
         # ---- estimator update(y_k) ----
-        if est_kind == EST_LINEAR:
+        if est_kind == EST_MEASURED_CURRENT:
+            if k > 0:
+                EK.linear_predict(xh, Ad, Bd, cd, u_a, ework)
+            y2[0] = y
+            y2[1] = x[K.S.I_M]
+            EK.linear_update_multi(xh, L2, C2, y2, innov)
+        elif est_kind == EST_LINEAR:
             EK.linear_update(xh, L, Ce, y)
         elif est_kind == EST_REDUCED:
             EK.reduced_update(y, True, Lr, z2, w, rs)
@@ -94,6 +104,8 @@ def _chunk(k0, k1, model_id, torque_out, p, n_sub, x, work, sig, up,
         r = s2o * v_ref
         if ctl_kind == CTL_LQI:
             u = CK.lqi_step(xh, r, Kx, Cc, x_op, i_index, prm, ls)
+        elif ctl_kind == CTL_LQI_FF:
+            u = CK.lqi_ff_step(xh, r, u_a, Kx, Cc, x_op, Nx, x1, i_index, prm, ls)
         else:
             u = CK.pi_step(xh, r, Cc, i_index, prm, ls)
         sat = ls[CK.Law.SAT] != 0.0
@@ -140,7 +152,8 @@ def supports(setup: Setup) -> Optional[str]:
         if missing:
             return (f"estimator 'none' needs derived plant labels {missing} "
                     f"(Plant.state_as); the fast engine only maps plant states")
-    elif est is not None and est.kind not in ("kalman", "luenberger5", "luenberger4"):
+    elif est is not None and est.kind not in ("kalman", "kalman_im", "luenberger5",
+                                              "luenberger4"):
         return f"estimator kind {est.kind!r} is not replayed by the fast engine"
     return None
 
@@ -161,13 +174,19 @@ def _arrays(setup: Setup):
     rc[RC_NOISE_SD] = math.sqrt(plant.noise.r_vv) if plant.noise.enabled else 0.0
     e1, e2 = np.zeros(1), np.zeros((1, 1))
     a = dict(Ad=e2, Bd=e1, cd=e1, Ce=e1, L=e1, F=e2, G=e1, H=e1, h=e1, Lr=e1,
-             Tinv=e2, A11=0.0, A12=e1, B1=0.0, c1=0.0, z2=e1, w=e1, rs=np.zeros(EK.N_REDUCED))
+             Tinv=e2, A11=0.0, A12=e1, B1=0.0, c1=0.0, z2=e1, w=e1, rs=np.zeros(EK.N_REDUCED),
+             L2=e2, C2=e2, y2=np.zeros(2), innov=np.zeros(2))
+    rc[RC_KC] = setup.params_plant.motor.k_c
     proj = np.zeros(n, dtype=np.int64)
     if est is None:
         est_kind = EST_NONE
         names = list(plant.model.state_names)
         proj[:] = [names.index(s) for s in lin.state_names]
         xh = np.zeros(n)
+    elif est.kind == "kalman_im":
+        est_kind = EST_MEASURED_CURRENT
+        a.update(Ad=_f(est.Ad), Bd=_f(est.Bd), cd=_f(est.cd), L2=_f(est.L2), C2=_f(est.C2))
+        xh = _f(est.x).copy()
     elif est.kind in ("kalman", "luenberger5"):
         est_kind = EST_LINEAR
         a.update(Ad=_f(est.Ad), Bd=_f(est.Bd), cd=_f(est.cd), Ce=_f(est.C), L=_f(est.L))
@@ -179,9 +198,13 @@ def _arrays(setup: Setup):
                  c1=float(est.c1), z2=_f(est.z2).copy(), w=_f(est.w).copy(),
                  rs=_f(est.rs).copy())
         xh = _f(est.x).copy()
+    Nx, x1 = np.zeros(n), np.zeros(n)
     if setup.scenario.controller == "lqi":
         ctl_kind = CTL_LQI
         Kx, x_op = _f(ctl.K_x), _f(ctl.x_op)
+    elif setup.scenario.controller == "lqi_ff":
+        ctl_kind = CTL_LQI_FF
+        Kx, x_op, Nx, x1 = _f(ctl.K_x), _f(ctl.x_op), _f(ctl.N_x), _f(ctl.x_1)
     else:
         ctl_kind = CTL_PI
         Kx, x_op = np.zeros(n), np.zeros(n)
@@ -194,14 +217,15 @@ def _arrays(setup: Setup):
                 work=np.empty((6, plant.kernel_state.size)), sig=np.empty(K.NSIG),
                 up=np.zeros(2), ref_v=np.zeros(size), ref_g=np.zeros(size),
                 noise=noise, rc=rc, est_kind=est_kind, xh=xh, ework=np.empty(n), proj=proj,
-                ctl_kind=ctl_kind, Kx=Kx, Cc=_f(ctl.C), x_op=x_op, i_index=int(ctl.i_index),
+                ctl_kind=ctl_kind, Kx=Kx, Cc=_f(ctl.C), x_op=x_op, Nx=Nx, x1=x1,
+                i_index=int(ctl.i_index),
                 prm=_f(ctl.prm).copy(), ls=_f(ctl.st).copy(), **a)
 
 
 _ORDER = ("model_id", "torque_out", "p", "n_sub", "x", "work", "sig", "up", "ref_v", "ref_g",
           "noise", "rc", "est_kind", "Ad", "Bd", "cd", "Ce", "L", "xh", "ework", "proj", "F",
-          "G", "H", "h", "Lr", "Tinv", "A11", "A12", "B1", "c1", "z2", "w", "rs", "ctl_kind",
-          "Kx", "Cc", "x_op", "i_index", "prm", "ls")
+          "G", "H", "h", "Lr", "Tinv", "A11", "A12", "B1", "c1", "z2", "w", "rs", "L2", "C2",
+          "y2", "innov", "ctl_kind", "Kx", "Cc", "x_op", "Nx", "x1", "i_index", "prm", "ls")
 
 
 def run_setup(setup: Setup, trace_path=None,

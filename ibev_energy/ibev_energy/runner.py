@@ -62,8 +62,12 @@ from ibev_msgs_py import catalogue, provenance
 #: The twelve design models a run accepts, and the choices of a run (the catalogue's).
 MODELS = catalogue.MODEL_NAMES
 ESTIMATORS = catalogue.RUN_ESTIMATORS
-CONTROLLERS = catalogue.CONTROLLERS
+CONTROLLERS = catalogue.RUN_CONTROLLERS
 ENGINES = ("fast", "reference")
+
+#: Below this speed a vehicle with zero reference counts as standing (``lqi_ff`` holds it
+#: at zero duty); assumed: 0.1 m/s, well below any speed a cycle asks for.
+STANDSTILL_MPS = 0.1
 
 #: Operating point of the linearized design model (the paper's steady cruise).
 DESIGN_SPEED_KMH = 60.0
@@ -198,7 +202,9 @@ def import_cores() -> None:
 def make_controller(kind: str, lin, params_plant, dt_s: float, design_model: str):
     """The LQI design and the controller object of a run: ``(LqiDesign, controller)``.
 
-    ``lqi``: ``LqiController`` on ``design_lqi(lin)`` (default weighting rule). ``pi``: a
+    ``lqi``: ``LqiController`` on ``design_lqi(lin)`` (default weighting rule). ``lqi_ff``:
+    ``LqiFfController``, the same design with reference feedforward and tracking anti-windup
+    on the applied duty (feedforward current up to the drive's ``i_max_a``). ``pi``: a
     ``PiController`` tuned by ``tune_pi`` to the LQI's rise time on the same linear model,
     fed ``C x_hat``. Both get the drive's motor-current limit of the *plant*
     (``[-inf, i_max_a]``: drive side only, see below) for their anti-windup: the drive clips
@@ -215,6 +221,12 @@ def make_controller(kind: str, lin, params_plant, dt_s: float, design_model: str
     limits = (-math.inf, mp.i_max_a)
     if kind == "lqi":
         return design, LqiController(design, dt_s=dt_s, i_limits_a=limits)
+    if kind == "lqi_ff":
+        from ibev_controller.lqi import LqiFfController, feedforward_gains
+        s2o = float(lin.speed_to_output) if lin.output_kind == "speed" else 0.0
+        return design, LqiFfController(design, feedforward_gains(design, lin),
+                                       i_ff_max_a=mp.i_max_a, y_stand=STANDSTILL_MPS * s2o,
+                                       dt_s=dt_s)
     from ibev_controller.pi import PiController, tune_pi
     gains = tune_pi(design, lin.A, lin.B)
     i_index = list(design.state_names).index("i_m_a")
@@ -355,6 +367,12 @@ def run_scenario(scenario: Scenario, trace_path=None,
                      energy=energy, setup=setup)
 
 
+def applied_duty(v_m_v: float, v_b_v: float, k_c: float) -> float:
+    """The duty the drive applied, ``V_m / (K_c V_b)`` (18), from a sample of ``plant/motor``
+    (NaN without a battery voltage)."""
+    return v_m_v / (k_c * v_b_v) if v_b_v > 0.0 else math.nan
+
+
 def _reference_loop(setup: Setup, trace_path, progress) -> RunStats:
     from ibev_energy.trace import TraceWriter
 
@@ -365,20 +383,29 @@ def _reference_loop(setup: Setup, trace_path, progress) -> RunStats:
     stats = RunStats()
     writer = TraceWriter(trace_path, trace_columns(setup)) if trace_path else None
     every = max(1, n // 100)
+    k_c = setup.params_plant.motor.k_c
+    applied = est is not None and getattr(est, "applied_input", False)
+    tracking = getattr(ctl, "tracks_applied_duty", False)
     try:
         for k in range(n):
             m = plant.measure()
             if k == 0:
                 stats.soc_start = float(m.soc_frac)
-            if est is not None:
+            u_a = applied_duty(m.v_m_v, m.v_b_v, k_c) if k > 0 else math.nan
+            if applied:
+                if k > 0:
+                    est.predict(u_a, dt_s)
+                est.update((m.y, m.i_m_a))
+                x_hat = est.x
+            elif est is not None:
                 est.update(m.y)
                 x_hat = est.x
             else:
                 x_hat = np.asarray(plant.state_as(labels), dtype=float)
             v_ref = ref.speed_mps(k)
             r_k = s2o * v_ref
-            u = ctl.step(x_hat, r_k)
-            if est is not None:
+            u = ctl.step(x_hat, r_k, u_a) if tracking else ctl.step(x_hat, r_k)
+            if est is not None and not applied:
                 est.predict(u, dt_s)
             err_kmh = abs(v_ref - m.speed_mps) * 3.6
             stats.sq_err_kmh2 += err_kmh * err_kmh

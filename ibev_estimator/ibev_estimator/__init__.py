@@ -26,17 +26,20 @@ from typing import Any, Optional, Sequence, Tuple
 
 import numpy as np
 
+from ibev_msgs_py import catalogue
 from ibev_msgs_py.linear_model import LinearModel
 
 from ibev_estimator.base import Estimator, PassThrough
-from ibev_estimator.kalman import StationaryKalman, TimeVaryingKalman, continuous_kalman
+from ibev_estimator.kalman import (MeasuredCurrentKalman, StationaryKalman, TimeVaryingKalman,
+                                   continuous_kalman)
 from ibev_estimator.luenberger import FullOrderLuenberger, ReducedOrderLuenberger
 
-ESTIMATOR_KINDS = ("kalman", "kalman_tv", "luenberger4", "luenberger5", "none")
+ESTIMATOR_KINDS = catalogue.ESTIMATOR_KINDS
 
 _CLASSES = {
     "kalman": StationaryKalman,
     "kalman_tv": TimeVaryingKalman,
+    "kalman_im": MeasuredCurrentKalman,
     "luenberger4": ReducedOrderLuenberger,
     "luenberger5": FullOrderLuenberger,
 }

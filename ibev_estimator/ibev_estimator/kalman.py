@@ -24,6 +24,7 @@ import scipy.linalg
 
 from ibev_msgs_py.linear_model import LinearModel
 
+from ibev_estimator import kernels
 from ibev_estimator.base import (Estimator, OutputInjectionEstimator, estimation_basis,
                                  van_loan_q)
 
@@ -108,6 +109,98 @@ class StationaryKalman(OutputInjectionEstimator):
         self.poles_continuous = poles
         self.poles_discrete = np.linalg.eigvals(Ad_k - np.outer(Ad_k @ L_k, C_k))
         self._post = False
+
+
+#: Variance of the motor-current measurement, A^2 (assumed: a drive's current sensor with
+#: about 1 % of the 700 A range as noise, 7 A standard deviation).
+R_II_DEFAULT = 49.0
+
+
+class MeasuredCurrentKalman(Estimator):
+    """Stationary Kalman filter on two measurements: the paper's output ``y`` and the motor
+    current the drive measures, predicting with the duty the drive *applied*.
+
+    A linear model taken at 60 km/h does not know the drive's current limiter, the friction
+    brake or the missing regeneration at standstill; with the current measured, the current
+    estimate cannot drift from the truth there, and the applied duty
+    (``V_m / (K_c V_b)`` of the drive's sample) is the input that actually drove the motor.
+    Per step k (``ibev_estimator.kernels``)::
+
+        predict(u_applied):  x = Ad @ x + Bd * u_applied + cd     # the duty over [t_{k-1}, t_k]
+        update([y, i_m]):    x = x + L @ ([y, i_m] - C2 @ x)
+
+    Parameters
+    ----------
+    model : LinearModel
+    dt_s : float
+    r_ww, r_vv : float
+        As :class:`StationaryKalman` (process-noise PSD, output variance per sample).
+    x0 : array-like, optional
+    r_ii : float
+        Variance of the current measurement per sample, A^2 (:data:`R_II_DEFAULT`).
+    i_state : str
+        Label of the motor-current state.
+    """
+
+    kind = "kalman_im"
+    #: the engines feed :meth:`predict` the applied duty of the drive's sample, before
+    #: :meth:`update` of the same sample
+    applied_input = True
+
+    def __init__(self, model: LinearModel, dt_s: float, r_ww: float = 0.2,
+                 r_vv: float = 0.2, x0: Optional[Sequence[float]] = None,
+                 r_ii: float = R_II_DEFAULT, i_state: str = "i_m_a"):
+        super().__init__(model, dt_s, x0)
+        if not (r_ii > 0 and np.isfinite(r_ii)):
+            raise ValueError(f"r_ii: {r_ii} A^2, accepted a finite variance > 0")
+        if i_state not in model.state_names:
+            raise ValueError(f"i_state: {i_state!r} is not a state of the model; accepted: "
+                             f"{', '.join(model.state_names)}")
+        self.r_ww, self.r_vv, self.r_ii = float(r_ww), float(r_vv), float(r_ii)
+        T, self.dropped = estimation_basis(model)
+        n = model.n_states
+        self.i_index = list(model.state_names).index(i_state)
+        self.C = model.C.copy()
+        C2 = np.vstack([model.C, np.eye(n)[self.i_index]])
+        self.C2 = np.ascontiguousarray(C2)
+        self.Qd, self.Rd = discrete_noise(model, self.Ad, self.dt_s, r_ww, r_vv)
+        R = np.diag([self.Rd, self.r_ii])
+        Ad_k, C_k, Q_k = T.T @ self.Ad @ T, C2 @ T, T.T @ self.Qd @ T
+        P_k = scipy.linalg.solve_discrete_are(Ad_k.T, C_k.T, Q_k, R)
+        L_k = P_k @ C_k.T @ np.linalg.inv(C_k @ P_k @ C_k.T + R)
+        self.L2 = np.ascontiguousarray(T @ L_k)
+        self.P_prior = T @ P_k @ T.T
+        self.P_post = (np.eye(n) - self.L2 @ C2) @ self.P_prior
+        self.poles_discrete = np.linalg.eigvals(Ad_k - Ad_k @ L_k @ C_k)
+        self._y2 = np.zeros(2)
+        self._innov = np.zeros(2)
+        self._post = False
+
+    def predict(self, u: float, dt_s: Optional[float] = None) -> None:
+        """Propagate with the duty the drive applied over the period."""
+        Ad, Bd, cd = self.discrete(self.dt_s if dt_s is None else dt_s)
+        kernels.linear_predict(self._x, Ad, Bd, cd, float(u), self._work)
+        self._post = False
+
+    def update(self, y) -> None:
+        """Correct with ``(y, i_m)``; a scalar ``y`` alone, or None, does not correct."""
+        if y is None:
+            return
+        arr = np.asarray(y, dtype=float).reshape(-1)
+        if arr.size != 2:
+            raise ValueError(f"y: {arr.size} value(s), accepted 2 (output, motor current A)")
+        self._y2[:] = arr
+        kernels.linear_update_multi(self._x, self.L2, self.C2, self._y2, self._innov)
+        self._post = True
+
+    @property
+    def variances(self) -> np.ndarray:
+        return np.diag(self.P_post if self._post else self.P_prior).copy()
+
+    @property
+    def gain(self) -> np.ndarray:
+        """Gain of the output ``y`` (the first column of L)."""
+        return self.L2[:, 0].copy()
 
 
 class TimeVaryingKalman(Estimator):

@@ -100,3 +100,21 @@ def reduced_estimate(Tinv, y, z2, x):
         for j in range(1, n):
             s += Tinv[i, j] * z2[j - 1]
         x[i] = s
+
+
+@jit
+def linear_update_multi(x, L, C, y, innov):
+    """``x = x + L (y - C x)`` in place for ``p`` outputs: ``L`` (n, p), ``C`` (p, n),
+    ``y`` and the scratch ``innov`` (p,)."""
+    p = y.size
+    n = x.size
+    for j in range(p):
+        s = 0.0
+        for i in range(n):
+            s += C[j, i] * x[i]
+        innov[j] = y[j] - s
+    for i in range(n):
+        s = 0.0
+        for j in range(p):
+            s += L[i, j] * innov[j]
+        x[i] = x[i] + s

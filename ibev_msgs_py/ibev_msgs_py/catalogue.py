@@ -34,15 +34,25 @@ BATTERY_KINDS: Tuple[str, ...] = ("liion", "leadacid")
 
 #: Every estimator the cores build (``ibev_estimator.make_estimator``); ``none`` passes the
 #: true state through (offline only: a ROS run without an estimator has no estimator node).
-ESTIMATOR_KINDS: Tuple[str, ...] = ("kalman", "kalman_tv", "luenberger4", "luenberger5", "none")
+ESTIMATOR_KINDS: Tuple[str, ...] = ("kalman", "kalman_tv", "kalman_im", "luenberger4",
+                                    "luenberger5", "none")
 #: The estimator choices of a closed-loop run (``ibev-sim``, ``run_cycle.sh``). ``kalman_tv``
 #: is not offered: the fused offline loop replays stationary gains only, and a run's offline
 #: and ROS results must stay equal.
-RUN_ESTIMATORS: Tuple[str, ...] = ("kalman", "luenberger4", "luenberger5", "none")
+RUN_ESTIMATORS: Tuple[str, ...] = ("kalman", "kalman_im", "luenberger4", "luenberger5", "none")
+#: What the ROS nodes do not run yet: the estimator that measures the motor current and
+#: predicts with the applied duty, and the LQI with feedforward (offline engines only).
+OFFLINE_ONLY: Tuple[str, ...] = ("kalman_im", "lqi_ff")
+#: The estimator choices of a ROS run (``run_cycle.sh``).
+ROS_ESTIMATORS: Tuple[str, ...] = tuple(k for k in RUN_ESTIMATORS if k not in OFFLINE_ONLY)
 #: The kinds an estimator node runs (a node always estimates something).
-NODE_ESTIMATORS: Tuple[str, ...] = tuple(k for k in ESTIMATOR_KINDS if k != "none")
-#: Control laws: the paper's LQI with integral action, and the PI baseline.
+NODE_ESTIMATORS: Tuple[str, ...] = tuple(k for k in ESTIMATOR_KINDS
+                                         if k != "none" and k not in OFFLINE_ONLY)
+#: Control laws of a node: the paper's LQI with integral action, and the PI baseline.
 CONTROLLERS: Tuple[str, ...] = ("lqi", "pi")
+#: Control laws of an offline run: also the LQI with reference feedforward and tracking
+#: anti-windup on the applied duty (``ibev_controller.lqi.LqiFfController``).
+RUN_CONTROLLERS: Tuple[str, ...] = CONTROLLERS + ("lqi_ff",)
 
 
 def accepted(field: str, value: str, choices: Iterable[str]) -> str:
