@@ -62,7 +62,7 @@ class Law(IntEnum):
     STARTED = 1     # 1 after the first step
     SAT = 2         # 1 if the last command was clipped
     V = 3           # last unsaturated command
-    R_PREV = 4      # last reference (for its rate)
+    R_GOV = 4       # governed reference: the reference as fast as the drive can follow it
 
 
 N_LQI = len(Lqi)
@@ -132,46 +132,61 @@ def lqi_step(xh, r, Kx, C, x_op, i_index, prm, st):
 def lqi_ff_step(xh, r, u_a, Kx, C, x_op, Nx, x1, i_index, prm, st):
     """One period of the LQI with reference feedforward and tracking anti-windup.
 
-    The reference ``r`` and its rate (backward difference of successive calls) give the
-    state and duty the linear model needs to follow them, ``x_r = x_op + N_x dr + x_1 rdot``
-    and ``u_r = u_op + N_u dr + u_1 rdot`` (``dr = r - r_op``); the rate is cut so that the
-    feedforward current ``x_r[i_index]`` stays within the drive's motoring limit. The law is
-    ``v = u_r - K_x (x_hat - x_r) - K_i x_i``, clipped to [u_min, u_max].
+    Reference governor: the law follows ``r_g``, which moves to the reference ``r`` each step
+    unless that needs more motoring current than the drive has; then it rises at the rate
+    the feedforward current ``x_op + N_x dr + x_1 rdot`` (at ``i_index``) reaches the limit
+    with. ``r_g`` and its rate give the state and duty the linear model needs to follow them,
+    ``x_r = x_op + N_x dr + x_1 rdot`` and ``u_r = u_op + N_u dr + u_1 rdot``
+    (``dr = r_g - r_op``). The law is ``v = u_r - K_x (x_hat - x_r) - K_i x_i``, clipped to
+    [u_min, u_max]; the integrator integrates ``r_g - C x_hat``. On a reference the drive can
+    follow, ``r_g = r`` and the rate is the backward difference of successive references.
 
-    Anti-windup: ``u_a`` is the duty the drive applied for the previous command (NaN: not
-    known). Where the drive gave less than asked while motoring, or the vehicle stands, the
-    integrator is moved by ``k_b`` of the gap so that the command returns to what the drive
-    can do (back-calculation on the applied duty: no switching, so no limit cycle). At the
-    duty limits it integrates only back inwards. A vehicle with zero reference that stands
-    is held at zero duty (the integrator is set so that ``v = 0``), never driven backwards.
+    Anti-windup by back-calculation (no switching, so no limit cycle): the integrator is
+    moved by ``k_b`` of the gap between the last unsaturated command and what was applied:
+    ``u_a``, the duty the drive applied for it (NaN: not known), where the drive gave less
+    than asked while motoring; else the clipped command, where the duty limits cut it (below
+    the regeneration limit the friction brake completes the braking, so there the duty clip
+    is the only limit). At the duty limits it integrates only back inwards. A vehicle with
+    zero reference that stands is held at zero duty (the integrator is set so that
+    ``v = 0``): neither driven nor braked with reverse motor torque.
     """
     dt = prm[Lqi.DT]
     ki = prm[Lqi.K_I]
     started = st[Law.STARTED] != 0.0
-    rdot = (r - st[Law.R_PREV]) / dt if started else 0.0
-    st[Law.R_PREV] = r
-    dr = r - prm[LqiFf.R_OP]
-    if i_index >= 0 and x1[i_index] > 0.0:
-        i_ss = x_op[i_index] + Nx[i_index] * dr
-        if i_ss + x1[i_index] * rdot > prm[LqiFf.I_FF_MAX]:
-            rdot = (prm[LqiFf.I_FF_MAX] - i_ss) / x1[i_index]
+    rdot = 0.0
+    r_g = r
+    if started:
+        r_prev = st[Law.R_GOV]
+        rdot = (r - r_prev) / dt
+        if i_index >= 0 and x1[i_index] > 0.0:
+            i_ss = x_op[i_index] + Nx[i_index] * (r_prev - prm[LqiFf.R_OP])
+            rdot_max = max((prm[LqiFf.I_FF_MAX] - i_ss) / x1[i_index], 0.0)
+            if rdot > rdot_max:
+                rdot = rdot_max
+                r_g = r_prev + rdot * dt
+    st[Law.R_GOV] = r_g
+    dr = r_g - prm[LqiFf.R_OP]
     kdx = 0.0
     for i in range(xh.size):
         kdx += Kx[i] * (xh[i] - x_op[i] - Nx[i] * dr - x1[i] * rdot)
     u_ref = prm[Lqi.U_OP] + prm[LqiFf.N_U] * dr + prm[LqiFf.U_1] * rdot
     y = dot(C, xh)
-    e = r - y
+    e = r_g - y
     standing = r == 0.0 and abs(y) < prm[LqiFf.Y_STAND]
     if not started:
         if prm[Lqi.BUMPLESS] != 0.0 and ki != 0.0:
             st[Law.XI] = (u_ref - kdx - prm[Lqi.U_START]) / ki
         st[Law.STARTED] = 1.0
-    elif ki != 0.0 and u_a == u_a:   # u_a is not NaN
-        gap = st[Law.V] - u_a        # > 0: the drive applied less than the last command
-        if (gap > 0.0 and st[Law.V] > 0.0) or standing:
+    elif ki != 0.0:
+        v_last = st[Law.V]
+        u_last = min(max(v_last, prm[Lqi.U_MIN]), prm[Lqi.U_MAX])
+        gap = v_last - u_last        # the duty limits: what the clip took off
+        if u_a == u_a and v_last > 0.0 and u_a < u_last:   # u_a is not NaN
+            gap = v_last - u_a       # motoring, and the drive applied less than the command
+        if gap != 0.0:
             st[Law.XI] = st[Law.XI] + prm[LqiFf.K_B] * gap / ki
     v = u_ref - kdx - ki * st[Law.XI]
-    if standing and v < 0.0 and ki != 0.0:
+    if standing and ki != 0.0:       # hold: zero duty, neither driven nor braked backwards
         st[Law.XI] = (u_ref - kdx) / ki
         v = 0.0
     u = min(max(v, prm[Lqi.U_MIN]), prm[Lqi.U_MAX])

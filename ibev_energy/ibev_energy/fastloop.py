@@ -56,6 +56,39 @@ ST_SQERR, ST_MAXERR, ST_SATSTEPS = 0, 1, 2
 RC_DT, RC_S2O, RC_NOISE_SD, RC_KC = range(4)
 N_RC = 4
 
+def _drop_stale_cache() -> None:
+    """Delete this module's numba cache when a kernel it calls has changed.
+
+    numba keys a cached function on its own source file only, so after an edit of a kernel
+    module the fused loop would load machine code that still runs the old law. A stamp of
+    the kernel sources next to the cache decides (a read-only install just compiles anew).
+    """
+    import hashlib
+    from pathlib import Path
+
+    import ibev_controller.kernels
+    import ibev_estimator.kernels
+    import ibev_msgs_py.jit
+
+    here = Path(__file__).resolve()
+    sources = [here] + [Path(m.__file__) for m in (K, EK, CK, ibev_controller.kernels,
+                                                    ibev_estimator.kernels, ibev_msgs_py.jit)]
+    digest = hashlib.sha256(b"".join(p.read_bytes() for p in sorted(set(sources)))).hexdigest()
+    cache = here.parent / "__pycache__"
+    stamp = cache / f"{here.stem}.kernels-sha256"
+    try:
+        if stamp.exists() and stamp.read_text() == digest:
+            return
+        for f in cache.glob(f"{here.stem}.*.nb[ic]"):
+            f.unlink()
+        cache.mkdir(exist_ok=True)
+        stamp.write_text(digest)
+    except OSError:  # no write access: numba then caches elsewhere or compiles each time
+        pass
+
+
+if K.HAVE_NUMBA:
+    _drop_stale_cache()
 _jit = jit
 
 
@@ -128,8 +161,10 @@ def _chunk(k0, k1, model_id, torque_out, p, n_sub, x, work, sig, up,
             trace[row, 7] = sig[K.Sig.V_B]
             trace[row, 8] = sig[K.Sig.I_B]
             trace[row, 9] = sig[K.Sig.SOC]
+            trace[row, 10] = x[K.S.I_M]
+            trace[row, 11] = u_a
             for i in range(n):
-                trace[row, 10 + i] = xh[i]
+                trace[row, 12 + i] = xh[i]
         # ---- estimator predict(u_k) ----
         if est_kind == EST_LINEAR:
             EK.linear_predict(xh, Ad, Bd, cd, u, ework)

@@ -65,9 +65,11 @@ ESTIMATORS = catalogue.RUN_ESTIMATORS
 CONTROLLERS = catalogue.RUN_CONTROLLERS
 ENGINES = ("fast", "reference")
 
-#: Below this speed a vehicle with zero reference counts as standing (``lqi_ff`` holds it
-#: at zero duty); assumed: 0.1 m/s, well below any speed a cycle asks for.
-STANDSTILL_MPS = 0.1
+#: Below this (estimated) speed a vehicle with zero reference counts as standing: ``lqi_ff``
+#: holds it at zero duty instead of braking it with reverse motor torque. Assumed: 0.5 m/s
+#: (1.8 km/h, inside the band's 2 km/h; the speed estimate lags the last metre of a stop,
+#: when the friction brake the linear model does not know acts).
+STANDSTILL_MPS = 0.5
 
 #: Operating point of the linearized design model (the paper's steady cruise).
 DESIGN_SPEED_KMH = 60.0
@@ -333,7 +335,7 @@ def resolved_parameters(setup: Setup) -> Dict[str, Any]:
 def trace_columns(setup: Setup):
     names = [f"xhat_{s}" for s in setup.lin.state_names]
     return ["t_s", "ref_speed_mps", "speed_mps", "y", "r_output", "u_c", "saturated",
-            "v_b_v", "i_b_a", "soc_frac"] + names
+            "v_b_v", "i_b_a", "soc_frac", "i_m_a", "u_applied"] + names
 
 
 def run_scenario(scenario: Scenario, trace_path=None,
@@ -416,7 +418,7 @@ def _reference_loop(setup: Setup, trace_path, progress) -> RunStats:
             if writer is not None:
                 writer.write_row([k * dt_s, v_ref, m.speed_mps, m.y, r_k, u,
                                   1.0 if ctl.saturated else 0.0, m.v_b_v, m.i_b_a,
-                                  m.soc_frac, *np.asarray(x_hat, dtype=float)])
+                                  m.soc_frac, m.i_m_a, u_a, *np.asarray(x_hat, dtype=float)])
             plant.step(u, grade_frac=ref.grade_frac(k))
             if progress is not None and (k + 1) % every == 0:
                 progress(k + 1, n)

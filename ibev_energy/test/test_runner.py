@@ -65,6 +65,9 @@ def _assert_reports_close(a, b, rel=1e-9):
     dict(model="IMK-1", estimator="luenberger4", noise=True, seed=2),
     dict(model="SMK-1", estimator="none", controller="pi"),
     dict(model="IMK-2", estimator="kalman"),
+    dict(model="IMK-1", estimator="kalman_im", controller="lqi_ff", noise=True, seed=3),
+    dict(model="IMK-4", estimator="kalman_im", controller="lqi_ff"),
+    dict(model="IMK-3", estimator="none", controller="lqi_ff"),
 ])
 def test_fast_engine_equals_reference_on_flat(kwargs):
     sc = Scenario(cycle="flat", **kwargs)

@@ -138,7 +138,8 @@ def test_none_is_a_passthrough_and_kinds_are_validated():
         make_estimator("kalman", lin, 0.0)
     with pytest.raises(ValueError, match="r_vv"):
         make_estimator("kalman", lin, 0.01, r_vv=-1.0)
-    assert set(ESTIMATOR_KINDS) == {"kalman", "kalman_tv", "luenberger4", "luenberger5", "none"}
+    assert set(ESTIMATOR_KINDS) == {"kalman", "kalman_tv", "kalman_im", "luenberger4",
+                                    "luenberger5", "none"}
 
 
 def test_observer_poles_are_placed():

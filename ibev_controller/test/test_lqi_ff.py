@@ -1,0 +1,112 @@
+"""The LQI with reference feedforward and tracking anti-windup (``lqi_ff``), on IMK-1's
+linearized model: analytic steady states, the reference governor, back-calculation on the
+applied duty and the standstill hold, each against a counter-example."""
+
+import math
+
+import numpy as np
+import pytest
+
+from ibev_controller.lqi import (LqiController, LqiFfController, design_lqi,
+                                 feedforward_gains)
+
+DT = 0.01
+
+
+@pytest.fixture(scope="module")
+def setup():
+    from ibev_plant.linearize import linearize
+    lin = linearize("IMK-1")
+    design = design_lqi(lin, dt_s=DT, model="IMK-1")
+    return lin, design, feedforward_gains(design, lin)
+
+
+def make(setup, **kw):
+    lin, design, ff = setup
+    kw.setdefault("bumpless", False)
+    return LqiFfController(design, ff, i_ff_max_a=700.0,
+                           y_stand=0.5 * float(lin.speed_to_output), dt_s=DT, **kw)
+
+
+def test_feedforward_is_a_steady_state_of_the_model(setup):
+    lin, design, ff = setup
+    T = design.basis
+    dr = -100.0  # 100 rad/s below the operating point
+    dx, du = ff.N_x * dr, ff.N_u * dr
+    resid = T.T @ (lin.A @ dx + lin.B * du)
+    assert np.max(np.abs(resid)) < 1e-9 * max(1.0, np.max(np.abs(T.T @ lin.A @ dx)))
+    assert float(design.C @ dx) == pytest.approx(dr, rel=1e-12)
+    assert float(design.C @ ff.x_1) == pytest.approx(0.0, abs=1e-9)  # a ramp moves no output
+
+
+def test_on_the_feedforward_state_the_law_gives_the_feedforward_duty(setup):
+    lin, design, ff = setup
+    ctl = make(setup)
+    r = ff.r_op - 100.0
+    x = design.x_op + ff.N_x * (r - ff.r_op)
+    u = ctl.step(x, r, math.nan)
+    assert u == pytest.approx(design.u_op + ff.N_u * (r - ff.r_op), abs=1e-12)
+    # the paper's law on the same state adds feedback on x - x_op: another duty
+    assert LqiController(design, dt_s=DT, bumpless=False).step(x, r) != pytest.approx(u)
+
+
+def test_a_feasible_ramp_is_followed_and_an_infeasible_one_governed(setup):
+    lin, design, ff = setup
+    i = list(design.state_names).index("i_m_a")
+    slow = make(setup)
+    x = design.x_op + ff.N_x * (-200.0)
+    slow.step(x, ff.r_op - 200.0, math.nan)
+    slow.step(x, ff.r_op - 200.0 + 0.01, math.nan)          # 1 rad/s^2: feasible
+    assert slow.st[4] == pytest.approx(ff.r_op - 200.0 + 0.01)
+    fast = make(setup)
+    fast.step(x, ff.r_op - 200.0, math.nan)
+    fast.step(x, ff.r_op, math.nan)                         # 200 rad/s in one step
+    r_g = fast.st[4]
+    rate = (r_g - (ff.r_op - 200.0)) / DT
+    i_ff = design.x_op[i] + ff.N_x[i] * (-200.0) + ff.x_1[i] * rate
+    assert ff.r_op - 200.0 < r_g < ff.r_op and i_ff == pytest.approx(700.0, rel=1e-9)
+
+
+def test_back_calculation_returns_the_command_to_what_the_drive_applied(setup):
+    lin, design, ff = setup
+    ctl = make(setup)
+    x = design.x_op.copy()
+    r = ff.r_op + 1.0
+    v0 = ctl.step(x, r, math.nan)
+    assert 0.0 < v0 < 1.0 and not ctl.saturated
+    xi0 = ctl.integrator
+    ctl.step(x, r, v0 - 0.05)       # the drive applied 0.05 less than the command
+    # k_b = 1: the integrator moved by the whole gap, then integrated the error (1 rad/s)
+    assert ctl.integrator == pytest.approx(xi0 + 0.05 / design.K_i + DT * 1.0, rel=1e-9)
+
+
+def test_motoring_without_a_gap_only_integrates(setup):
+    lin, design, ff = setup
+    ctl = make(setup)
+    x = design.x_op.copy()
+    v0 = ctl.step(x, ff.r_op + 1.0, math.nan)
+    xi0 = ctl.integrator
+    ctl.step(x, ff.r_op + 1.0, v0)  # applied what was asked
+    assert ctl.integrator == pytest.approx(xi0 + DT * 1.0, rel=1e-9)
+
+
+def test_standing_with_zero_reference_holds_zero_duty(setup):
+    lin, design, ff = setup
+    x0 = np.zeros(len(design.state_names))
+    # an integrator wound so that the paper's law brakes at standstill (v = -0.5)
+    xi = (design.u_op + float(design.K_x @ design.x_op) + 0.5) / design.K_i
+    held = make(setup)
+    held.reset(integrator=xi)
+    assert held.step(x0, 0.0, 0.0) == 0.0
+    assert held.step(x0, 0.0, 0.0) == 0.0
+    paper = LqiController(design, dt_s=DT, bumpless=False)
+    paper.reset(integrator=xi)
+    assert paper.step(x0, 0.0) == pytest.approx(-0.5)  # counter-example: the paper's law pushes backwards
+
+
+def test_parameters_are_validated(setup):
+    lin, design, ff = setup
+    with pytest.raises(ValueError, match=r"i_ff_max_a: 0.0 A, accepted a finite current > 0"):
+        LqiFfController(design, ff, i_ff_max_a=0.0, y_stand=1.0, dt_s=DT)
+    with pytest.raises(ValueError, match=r"k_b: 1.5, accepted \(0, 1\]"):
+        LqiFfController(design, ff, i_ff_max_a=700.0, y_stand=1.0, dt_s=DT, k_b=1.5)

@@ -1,0 +1,129 @@
+"""Drive quality of the default drive-cycle law (``lqi_ff`` with ``kalman_im``) against the
+targets a control engineer sets, each shown failing on the paper's law (``lqi`` with
+``kalman``, the estimator predicting with the commanded duty).
+
+Definitions (docs/drive_quality.md): the WLTP band is +-2 km/h / +-1 s around the reference;
+a duty reversal is a sign change between successive duty increments larger than 0.02; a
+step is at a limit when the duty is clipped, the drive gave less duty than asked while
+motoring, or the motor current is within 2 % of the drive's limit.
+"""
+
+import functools
+import math
+
+import numpy as np
+import pytest
+
+from ibev_energy import drive_quality as dq
+
+DEFAULT = ("lqi_ff", "kalman_im")
+PAPER = ("lqi", "kalman")
+LIMIT_FRAC = 0.98
+
+
+@functools.lru_cache(maxsize=None)
+def drive(model, cycle, law, tmp="/tmp"):
+    """(report, trace columns as arrays, drive-quality report, i_max_a) of one fast run."""
+    import tempfile
+    from ibev_energy.runner import Scenario, run_scenario
+    from ibev_energy.trace import read_trace
+    from ibev_plant.models import default_params_for
+
+    controller, estimator = law
+    with tempfile.TemporaryDirectory() as d:
+        path = f"{d}/trace.csv"
+        res = run_scenario(Scenario(model=model, cycle=cycle, controller=controller,
+                                    estimator=estimator), trace_path=path, engine="fast")
+        tr = read_trace(path)
+    tr = {k: np.asarray(v, dtype=float) for k, v in tr.items()}
+    params = default_params_for(res.setup.plant_model)
+    i_max = params.motor.i_max_a
+    at_limit = at_limit_steps(tr, i_max)
+    rep = dq.as_report(dq.evaluate_drive_quality(tr["speed_mps"], tr["ref_speed_mps"],
+                                                 res.setup.dt_s,
+                                                 dq.road_load_from_params(params),
+                                                 at_limit=at_limit))
+    return res.report, tr, rep, i_max
+
+
+def at_limit_steps(tr, i_max):
+    u, ua = tr["u_c"], np.nan_to_num(tr["u_applied"], nan=0.0)
+    return ((tr["saturated"] > 0) | (tr["i_m_a"] >= LIMIT_FRAC * i_max)
+            | ((u > 0) & (ua < u - 0.01)))
+
+
+def reversals_per_s_while_limited(tr, i_max, dt_s):
+    du = np.diff(tr["u_c"])
+    limited = tr["i_m_a"][1:] >= LIMIT_FRAC * i_max
+    big = np.flatnonzero(np.abs(du) > 0.02)
+    flips = [k for a, k in zip(big[:-1], big[1:]) if np.sign(du[a]) != np.sign(du[k])
+             and limited[k]]
+    t_lim = limited.sum() * dt_s
+    return len(flips) / t_lim if t_lim else 0.0, t_lim
+
+
+def current_ripple_frac(tr, i_max, dt_s, edge_s=0.5):
+    """Peak-to-peak motor current over the current-limited stretch (its first and last
+    ``edge_s`` left out: entering and leaving the limit is no ripple), per limit."""
+    lim = np.flatnonzero(tr["i_m_a"] >= LIMIT_FRAC * i_max)
+    if lim.size == 0:
+        return 0.0
+    e = int(round(edge_s / dt_s))
+    inner = np.arange(lim[0] + e, lim[-1] - e)
+    if inner.size == 0:
+        return 0.0
+    i = tr["i_m_a"][inner]
+    return float((i.max() - i.min()) / i_max)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("law,ok", [(DEFAULT, True), (PAPER, False)])
+def test_flat_no_chatter_at_the_current_limit(law, ok):
+    rep, tr, _, i_max = drive("IMK-1", "flat", law)
+    dt = rep["duration_s"] / rep["steps"]
+    rate, t_lim = reversals_per_s_while_limited(tr, i_max, dt)
+    assert t_lim > 5.0  # the flat test is current-limited most of the time either way
+    ripple = current_ripple_frac(tr, i_max, dt)
+    assert bool(rate <= 1.0 and ripple < 0.01) is ok, (rate, ripple)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("model", ["IMK-1", "IMK-3"])
+def test_nedc_stays_in_the_band(model):
+    rep, _, q, _ = drive(model, "nedc", DEFAULT)
+    assert q["band_outside_s"] == 0.0, q["band_excursion_list"]
+    assert rep["speed_rmse_kmh"] <= 0.8
+
+
+@pytest.mark.slow
+def test_nedc_paper_law_leaves_the_band():
+    rep, _, q, _ = drive("IMK-1", "nedc", PAPER)
+    assert q["band_outside_s"] > 0.0 and rep["speed_rmse_kmh"] > 0.8
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("model", ["IMK-1", "IMK-3"])
+def test_wltc3b_only_full_load_excursions(model):
+    rep, tr, q, i_max = drive(model, "wltc3b", DEFAULT)
+    assert q["band_control_s"] == 0.0, [e for e in q["band_excursion_list"]
+                                        if e["kind"] == "control"]
+    free = ~at_limit_steps(tr, i_max)
+    err = (tr["speed_mps"] - tr["ref_speed_mps"])[free] * 3.6
+    assert math.sqrt(float(np.mean(err ** 2))) <= 0.8
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("law,ok", [(DEFAULT, True), (PAPER, False)])
+def test_no_negative_duty_at_standstill(law, ok):
+    _, tr, _, _ = drive("IMK-1", "nedc", law)
+    stand = (tr["ref_speed_mps"] == 0.0) & (np.abs(tr["speed_mps"]) < 0.1)
+    assert stand.sum() > 1000
+    assert bool(float(tr["u_c"][stand].mean()) >= 0.0) is ok
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("law,ok", [(DEFAULT, True), (PAPER, False)])
+def test_motor_current_estimate_within_5_percent_of_the_limit(law, ok):
+    _, tr, _, i_max = drive("IMK-1", "nedc", law)
+    rms = math.sqrt(float(np.mean((tr["xhat_i_m_a"] - tr["i_m_a"]) ** 2)))
+    assert bool(rms < 0.05 * i_max) is ok, rms
