@@ -22,7 +22,8 @@ exactly this order (the ROS runtime follows the same order and must reproduce th
 
 Construction (:func:`build`): the plant ``Plant(make_model(plant), default_params_for(plant),
 dt_s, NoiseSpec(r_vv, noise), seed)``; the design ``linearize(design_model,
-default_params_for(design_model), speed_kmh=60)``; the controller :func:`make_controller`
+default_params_for(design_model), speed_kmh=60)`` (a scenario's ``vehicle`` and
+``overrides`` replace those parameter sets, :func:`vehicle_params`); the controller :func:`make_controller`
 (LQI or PI with the plant's drive current limits in the anti-windup); the estimator
 ``make_estimator(kind, lin, dt_s, r_ww, r_vv, x0=plant.state_as(lin.state_names))`` (the
 true initial state: standstill, full battery); ``Reference(load_cycle(cycle), dt_s)``.
@@ -49,13 +50,15 @@ matrices and the plant's own kernel, fused into one compiled loop; used by ``ibe
 
 from __future__ import annotations
 
+import functools
 import math
 import time
 from dataclasses import asdict, dataclass, field
-from typing import Any, Callable, Dict, Optional
+from typing import Any, Callable, Dict, Optional, Tuple
 
 import numpy as np
 
+from ibev_energy import overrides as ov
 from ibev_energy.indices import EnergyTotals
 from ibev_msgs_py import catalogue, provenance
 
@@ -64,6 +67,9 @@ MODELS = catalogue.MODEL_NAMES
 ESTIMATORS = catalogue.RUN_ESTIMATORS
 CONTROLLERS = catalogue.CONTROLLERS
 ENGINES = ("fast", "reference")
+#: Which vehicle the controller is designed on: the run's own (``redesign``) or the design
+#: model's default parameter set whatever the run's vehicle (``nominal``).
+DESIGNS = ("redesign", "nominal")
 
 #: Operating point of the linearized design model (the paper's steady cruise).
 DESIGN_SPEED_KMH = 60.0
@@ -109,6 +115,20 @@ class Scenario:
         measurement noise variance of the plant.
     grade_frac : float or None
         Constant road grade (rise/run) added to the cycle; ``None``: the cycle's own.
+    vehicle : str or None
+        Path of a vehicle parameter file (tagged YAML, as
+        ``ibev_plant/data/molina_itb3_liion.yaml``) for the plant; ``None``: the plant
+        model's default set (``ibev_plant.models.default_params_for``).
+    overrides : tuple of (str, float)
+        Vehicle parameters replaced by name (``(("vehicle.m_v_kg", 800.0),)``, see
+        :mod:`ibev_energy.overrides`); a mapping is accepted and stored as sorted pairs.
+    design : {"redesign", "nominal"}
+        ``redesign``: linearization and controller design on the run's vehicle (``vehicle``
+        and ``overrides``); ``nominal``: on the design model's default set, as if the
+        controller had been designed once for the nominal car.
+
+    With ``vehicle`` None and no overrides a run is the run it was before these three
+    fields existed (same objects, same report, same ``params_sha256``).
     """
 
     model: str = "IMK-1"
@@ -123,8 +143,16 @@ class Scenario:
     r_ww: float = 0.2
     r_vv: float = 0.2
     grade_frac: Optional[float] = None
+    vehicle: Optional[str] = None
+    overrides: Tuple[Tuple[str, float], ...] = ()
+    design: str = "redesign"
 
     def __post_init__(self):
+        # one canonical form (sorted pairs), so equal overrides compare and hash equal
+        object.__setattr__(self, "overrides", ov.normalise(self.overrides))
+        catalogue.accepted("design", self.design, DESIGNS)
+        if self.vehicle is not None and (not isinstance(self.vehicle, str) or not self.vehicle):
+            raise ValueError(f"vehicle: {self.vehicle!r}, accepted a vehicle file path or None")
         catalogue.accepted("model", self.model, MODELS)
         if self.design_model is not None:
             catalogue.accepted("design_model", self.design_model, MODELS)
@@ -158,8 +186,81 @@ class Scenario:
 
     def label(self) -> str:
         dm, pl = self.resolved()
+        extra = ""
+        if self.vehicle is not None:
+            extra += f" vehicle={self.vehicle}"
+        if self.overrides:
+            extra += " " + " ".join(f"{k}={v:g}" for k, v in self.overrides)
+        if self.vehicle is not None or self.overrides:
+            extra += f" design={self.design}"
         return (f"{dm}->{pl} {self.cycle} {self.estimator}/{self.controller}"
-                f"{' noise' if self.noise else ''} seed={self.seed}")
+                f"{' noise' if self.noise else ''} seed={self.seed}{extra}")
+
+    def nominal_vehicle(self) -> bool:
+        """True when the run uses the default parameter sets (no vehicle file, no
+        overrides): then it is exactly the run these options did not change."""
+        return self.vehicle is None and not self.overrides
+
+
+#: Fields added for vehicles, with the value that means "as before" (left out of hashes).
+_VEHICLE_FIELD_DEFAULTS = (("vehicle", None), ("overrides", ()), ("design", "redesign"))
+
+
+def scenario_fields(scenario: Scenario) -> Dict[str, Any]:
+    """The scenario as a plain dict for records and hashes; the vehicle fields are left
+    out where they hold their defaults, so a run without a vehicle hashes as it always did."""
+    d = asdict(scenario)
+    for name, default in _VEHICLE_FIELD_DEFAULTS:
+        if d[name] == default:
+            del d[name]
+    if "overrides" in d:
+        d["overrides"] = {k: v for k, v in d["overrides"]}
+    return d
+
+
+@functools.lru_cache(maxsize=None)
+def _default_set(kind: str):
+    # the sets are frozen; one load per process (a sweep resolves thousands of runs)
+    from ibev_plant.params import default_params
+    return default_params(kind)
+
+
+def _check_chemistry(model: str, params, role: str) -> None:
+    need = catalogue.battery_of(model)
+    if need != "none" and params.battery_kind != need:
+        raise ValueError(f"vehicle: {params.name!r} is a {params.battery_kind} vehicle; "
+                         f"the {role} model {model} needs a {need} vehicle")
+
+
+def vehicle_params(scenario: Scenario):
+    """``(params_design, params_plant)``: the parameter sets of a run's design and plant.
+
+    The plant: ``scenario.vehicle`` (a file) or the plant model's default set, with
+    ``scenario.overrides`` applied. The design: the same vehicle under ``design="redesign"``
+    (the design model's default set stands in for a missing file), the design model's
+    default set under ``design="nominal"``.
+
+    Raises
+    ------
+    ValueError
+        An unknown or derived parameter name, a value out of range, a vehicle whose battery
+        does not fit the plant (or redesigned design) model; FileNotFoundError for a
+        missing vehicle file.
+    """
+    dm, pl = scenario.resolved()
+    if scenario.nominal_vehicle():
+        return _default_set(catalogue.chemistry_of(dm)), _default_set(catalogue.chemistry_of(pl))
+    file_set = ov.load_vehicle(scenario.vehicle) if scenario.vehicle is not None else None
+    params_plant = ov.apply(file_set or _default_set(catalogue.chemistry_of(pl)),
+                            scenario.overrides)
+    _check_chemistry(pl, params_plant, "plant")
+    if scenario.design == "nominal":
+        params_design = _default_set(catalogue.chemistry_of(dm))
+    else:
+        params_design = ov.apply(file_set or _default_set(catalogue.chemistry_of(dm)),
+                                 scenario.overrides)
+        _check_chemistry(dm, params_design, "design")
+    return params_design, params_plant
 
 
 @dataclass
@@ -227,15 +328,14 @@ def build(scenario: Scenario) -> Setup:
     from ibev_msgs_py.contract import dt_ns_from_rate
     from ibev_plant.integrate import NoiseSpec, Plant
     from ibev_plant.linearize import linearize
-    from ibev_plant.models import default_params_for, make_model
+    from ibev_plant.models import make_model
     from ibev_profiles.cycles import load_cycle
     from ibev_profiles.reference import Reference
 
     dm, pl = scenario.resolved()
     dt_ns = dt_ns_from_rate(scenario.rate_hz)
     dt_s = dt_ns * 1e-9
-    params_design = default_params_for(dm)
-    params_plant = default_params_for(pl)
+    params_design, params_plant = vehicle_params(scenario)
     lin = linearize(dm, params_design, speed_kmh=DESIGN_SPEED_KMH)
     plant_model = make_model(pl, params_plant)
     noise = NoiseSpec(r_vv=scenario.r_vv, enabled=bool(scenario.noise))
@@ -311,9 +411,10 @@ def make_report(setup: Setup, energy: Dict[str, float], stats: RunStats, wall_s:
 
 
 def resolved_parameters(setup: Setup) -> Dict[str, Any]:
-    """Everything that fixes a run's result besides the code: the scenario and both vehicle
+    """Everything that fixes a run's result besides the code: the scenario (its vehicle
+    file and overrides included, :func:`scenario_fields`) and both resolved vehicle
     parameter sets (what the report's ``params_sha256`` hashes)."""
-    return {"scenario": asdict(setup.scenario), "vehicle_design": setup.params_design,
+    return {"scenario": scenario_fields(setup.scenario), "vehicle_design": setup.params_design,
             "vehicle_plant": setup.params_plant}
 
 
@@ -404,5 +505,5 @@ def _reference_loop(setup: Setup, trace_path, progress) -> RunStats:
 
 
 def scenario_dict(scenario: Scenario) -> Dict[str, Any]:
-    """Plain dict of a scenario (for sweep records)."""
+    """Plain dict of a scenario (for sweep records), every field included."""
     return asdict(scenario)
