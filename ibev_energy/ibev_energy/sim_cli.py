@@ -4,13 +4,22 @@ Examples::
 
     ibev-sim --model IMK-1 --cycle flat --json
     ibev-sim --design-model SMK-1 --plant IMK-1 --cycle wltc3b --noise --seed 3 --trace run.csv
+    ibev-sim --model IMK-1 --cycle nedc --vehicle my_car.yaml --design nominal
     ibev-sim --sweep --models IMK-1,IMK-3 --cycles nedc,wltc3b --estimators kalman,none \\
              --seeds 0-3 --noise --out sweep_out --jobs 2
+    ibev-sim --sweep --spec mass.yaml --out sweep_out --scheduler tcp://10.0.0.5:8786
 
 ``--model M`` is the design model M on the plant the paper tests it on (SMK-1 -> IMK-1,
 SMK-2 -> IMK-3, IMK-k -> IMK-k, torque twins alike); ``--design-model`` and ``--plant``
 choose either side independently. ``--engine reference`` runs the plain Python loop over
-the core objects instead of the fused compiled loop (same report, slower).
+the core objects instead of the fused compiled loop (same report, slower). ``--vehicle FILE``
+runs the plant on that vehicle parameter file, and the design on it too unless
+``--design nominal``.
+
+A sweep runs on Dask (``ibev_energy.sweep``): a LocalCluster of ``--jobs`` processes, or the
+cluster of ``--scheduler``; ``--spec`` reads its runs from a sweep spec file
+(``ibev_energy.sweep_spec``). Started again with the same ``--out`` it runs only what is not
+in that directory's journal yet.
 """
 
 from __future__ import annotations
@@ -19,7 +28,8 @@ import argparse
 import sys
 from typing import List, Optional, Sequence
 
-from ibev_energy.runner import CONTROLLERS, ENGINES, ESTIMATORS, MODELS, Scenario, run_scenario
+from ibev_energy.runner import (CONTROLLERS, DESIGNS, ENGINES, ESTIMATORS, MODELS, Scenario,
+                                run_scenario)
 
 
 def _list(text: str, accepted: Optional[Sequence[str]], what: str) -> List[str]:
@@ -73,6 +83,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--noise", action="store_true", help="measurement noise on y (R_vv = 0.2)")
     p.add_argument("--seed", type=int, default=0, help="noise seed (default 0)")
     p.add_argument("--rate-hz", type=float, default=100.0, help="control rate (default 100)")
+    p.add_argument("--vehicle", default=None, metavar="FILE.yaml",
+                   help="vehicle parameter file of the plant (default: the model's own set)")
+    p.add_argument("--design", choices=DESIGNS, default="redesign",
+                   help="redesign: controller designed on the run's vehicle (default); "
+                        "nominal: on the design model's default set")
     p.add_argument("--engine", choices=ENGINES, default="fast",
                    help="fast: fused compiled loop (default); reference: Python loop")
     p.add_argument("--json", action="store_true", help="print one JSON object")
@@ -87,9 +102,26 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--estimators", type=lambda t: _list(t, ESTIMATORS, "--estimators"),
                    default=None, help="comma list of estimators")
     g.add_argument("--seeds", type=_seeds, default=None, help="e.g. 0-4 or 0,3,7")
-    g.add_argument("--out", default="ibev_sweep", help="output directory (runs.jsonl, runs.csv)")
-    g.add_argument("--jobs", type=int, default=2, help="worker processes (default 2)")
+    g.add_argument("--spec", default=None, metavar="FILE.yaml",
+                   help="sweep spec file (axes, vehicle parameters, samples); instead of "
+                        "the axis options")
+    g.add_argument("--out", default="ibev_sweep",
+                   help="output directory (journal.jsonl, runs.jsonl, runs.csv, "
+                        "runs.parquet/); an existing one is resumed")
+    g.add_argument("--jobs", type=int, default=None,
+                   help="worker processes of the local cluster (default: the usable cores)")
+    g.add_argument("--scheduler", default=None, metavar="tcp://HOST:PORT",
+                   help="run on this Dask scheduler's workers instead of a local cluster")
+    g.add_argument("--batch-s", type=float, default=None, metavar="S",
+                   help="estimated seconds of runs per Dask task (default 1; 0: one run "
+                        "per task)")
     return p
+
+
+#: Options a spec file replaces (its axes and base say the same).
+_SPEC_REPLACES = ("model", "design_model", "plant", "cycle", "estimator", "controller",
+                  "noise", "seed", "rate_hz", "vehicle", "design", "models", "cycles",
+                  "estimators", "seeds")
 
 
 def _human(report: dict) -> str:
@@ -103,34 +135,16 @@ def _human(report: dict) -> str:
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
-    from ibev_energy.sweep import dumps_report, grid, run_sweep
     from ibev_energy.trace import Progress
 
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
         if args.sweep:
-            if args.trace:
-                parser.error("--trace: not accepted with --sweep (one trace per run is too much)")
-            if args.jobs < 1:
-                parser.error(f"--jobs: {args.jobs}, accepted an integer >= 1")
-            models = args.models or [args.design_model or args.model or "IMK-1"]
-            cycles = args.cycles or [args.cycle or "flat"]
-            estimators = args.estimators or [args.estimator]
-            seeds = args.seeds if args.seeds is not None else [args.seed]
-            base = Scenario(model=models[0], cycle=cycles[0], estimator=estimators[0],
-                            controller=args.controller, noise=args.noise, seed=seeds[0],
-                            rate_hz=args.rate_hz)
-            scenarios = grid(base, models, cycles, estimators, seeds)
-            if args.plant is not None:
-                scenarios = [_with_plant(s, args.plant) for s in scenarios]
-            reports = run_sweep(scenarios, args.out, jobs=args.jobs, engine=args.engine,
-                                stream=sys.stdout if args.json else None, quiet=args.quiet)
-            failed = [r for r in reports if r.get("error")]
-            if not args.quiet:
-                sys.stderr.write(f"[ibev-sim] sweep: {len(reports)} runs, {len(failed)} failed; "
-                                 f"wrote {args.out}/runs.jsonl and {args.out}/runs.csv\n")
-            return 1 if failed else 0
+            return _sweep(parser, args)
+        for opt in ("spec", "scheduler", "jobs", "batch_s"):
+            if getattr(args, opt) is not None:
+                parser.error(f"--{opt.replace('_', '-')}: accepted with --sweep only")
         if args.cycle is None:
             parser.error("--cycle: required (e.g. flat, nedc, wltc3b or a CSV path)")
         design = args.design_model or args.model
@@ -141,7 +155,11 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
                          f"give one of them")
         sc = Scenario(model=design, cycle=args.cycle, plant=args.plant,
                       estimator=args.estimator, controller=args.controller, noise=args.noise,
-                      seed=args.seed, rate_hz=args.rate_hz)
+                      seed=args.seed, rate_hz=args.rate_hz, vehicle=args.vehicle,
+                      design=args.design)
+        if sc.vehicle is not None:
+            from ibev_energy.runner import vehicle_params
+            vehicle_params(sc)  # a bad vehicle file is named before anything is built
         progress = None if args.quiet else Progress(label=sc.label())
         res = run_scenario(sc, trace_path=args.trace, progress=progress, engine=args.engine)
     except (ValueError, KeyError, FileNotFoundError) as exc:
@@ -154,9 +172,59 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     return 0
 
 
-def _with_plant(sc: Scenario, plant: str) -> Scenario:
-    from dataclasses import replace
-    return replace(sc, plant=plant)
+def dumps_report(report: dict) -> str:
+    from ibev_energy.sweep import dumps_report as dumps
+    return dumps(report)
+
+
+def _sweep(parser: argparse.ArgumentParser, args) -> int:
+    """``--sweep``: build the runs (spec file or axis options), check them, run them."""
+    from ibev_energy import sweep
+    from ibev_energy.sweep_spec import SpecError, cli_sweep, load_spec
+
+    if args.trace:
+        parser.error("--trace: not accepted with --sweep (one trace per run is too much)")
+    if args.jobs is not None and args.jobs < 1:
+        parser.error(f"--jobs: {args.jobs}, accepted an integer >= 1")
+    if args.jobs is not None and args.scheduler:
+        parser.error("--jobs: not accepted with --scheduler (the cluster has its own workers)")
+    if args.batch_s is not None and not (args.batch_s >= 0.0 and args.batch_s < 1e6):
+        parser.error(f"--batch-s: {args.batch_s}, accepted seconds in [0, 1e6)")
+    try:
+        if args.spec is not None:
+            given = [o for o in _SPEC_REPLACES if getattr(args, o) != parser.get_default(o)]
+            if given:
+                parser.error(f"--spec: not accepted with --{given[0].replace('_', '-')}; "
+                             f"give it in the spec file (base or axes)")
+            plan = load_spec(args.spec)
+        else:
+            models = args.models or [args.design_model or args.model or "IMK-1"]
+            cycles = args.cycles or [args.cycle or "flat"]
+            estimators = args.estimators or [args.estimator]
+            seeds = args.seeds if args.seeds is not None else [args.seed]
+            base = Scenario(model=models[0], cycle=cycles[0], estimator=estimators[0],
+                            controller=args.controller, noise=args.noise, seed=seeds[0],
+                            rate_hz=args.rate_hz, plant=args.plant, vehicle=args.vehicle,
+                            design=args.design)
+            plan = cli_sweep(base, models, cycles, estimators, seeds)
+    except (SpecError, ValueError, FileNotFoundError) as exc:
+        sys.stderr.write(f"ibev-sim: error: {exc}\n")
+        return 2
+    try:
+        rows = sweep.run_sweep(
+            plan.scenarios, args.out, jobs=args.jobs, engine=args.engine,
+            stream=sys.stdout if args.json else None, quiet=args.quiet,
+            scheduler=args.scheduler, param_names=plan.param_names,
+            batch_s=sweep.BATCH_S if args.batch_s is None else args.batch_s)
+    except sweep.SweepBusy as exc:
+        sys.stderr.write(f"ibev-sim: error: {exc}\n")
+        return 2
+    except KeyboardInterrupt:
+        sys.stderr.write(f"ibev-sim: interrupted; finished runs are kept in {args.out}/"
+                         f"{sweep.JOURNAL}: the same command runs the rest\n")
+        return 130
+    failed = [r for r in rows if r.get("error")]
+    return 1 if failed or len(rows) < len(plan.scenarios) else 0
 
 
 if __name__ == "__main__":  # pragma: no cover

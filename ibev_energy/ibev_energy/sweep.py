@@ -1,31 +1,91 @@
-"""``ibev-sim --sweep``: a grid of closed-loop runs over both cores, JSON lines + CSV table.
+"""``ibev-sim --sweep``: many closed-loop runs on a Dask cluster, resumable, in grid order.
 
-The grid is models x cycles x estimators x seeds (in that nesting order, seeds fastest);
-every other setting is shared. Runs go to a pool of ``jobs`` worker processes (default 2,
-the machine's cores); results are written in grid order as they arrive, so the output
-files do not depend on scheduling. A run that fails is recorded with its error and the
-sweep continues.
+Where the runs go
+-----------------
+Without an address a sweep starts a ``distributed.LocalCluster`` on this machine (``jobs``
+worker processes, one thread each); with ``scheduler="tcp://HOST:PORT"`` it runs on that
+cluster (``dask scheduler`` plus any number of ``dask worker``). Runs are grouped into tasks
+of consecutive grid runs, about :data:`BATCH_S` seconds of estimated work each and at least
+:data:`TASKS_PER_WORKER` tasks per worker thread: Dask's per-task cost (about 1 ms) is then
+below 0.3 % of even the shortest runs (a flat-cycle run is about 0.3 s, mostly the
+linearization and design), a killed worker loses at most one task, and the last tasks of a
+sweep are short enough to spread over every worker.
 
-Outputs in ``out_dir``: ``runs.jsonl`` (one report object per line, plus the scenario
-fields) and ``runs.csv`` (the same, one row per run, columns :data:`CSV_COLUMNS`).
+What is written
+---------------
+In ``out_dir``:
+
+* ``journal.jsonl``: the durable record, one JSON line per finished run in the order runs
+  finish, keyed by ``run_key`` (:func:`run_key`: SHA-256 of the resolved scenario, both
+  resolved vehicles, the cycle file's bytes, the engine and the code version). A sweep
+  started again on the same ``out_dir`` skips every key already there and runs only the
+  rest; a key is appended once, so nothing is duplicated. A crash can leave half a line at
+  the end: it is cut off when the journal is next opened (that run is run again).
+* ``runs.jsonl``, ``runs.csv`` and the Parquet dataset ``runs.parquet/`` (``part-NNNNN.parquet``
+  files of :data:`PARQUET_PART_ROWS` rows): every run of this sweep in grid order, whatever
+  the number of workers or the order in which runs finish. They are rewritten from the journal
+  and the new results at every start and written as the grid-order prefix grows, so an
+  interrupted sweep leaves a prefix, and a resumed one the complete set. Parquet parts are
+  written to a hidden temporary file and renamed, so the dataset only ever holds whole files.
+
+Each row holds the report (:data:`ibev_energy.runner.REPORT_KEYS`), ``error`` (empty on
+success), ``run_key``, ``vehicle``, ``design``, one column per varied vehicle parameter and
+``grid_index``; the JSON lines also hold the full scenario and both resolved parameter sets.
+A run that raises is recorded with its error (in the journal too: the same run fails the same
+way) and the sweep goes on. A task lost with its workers (Dask gives up on a task after its
+workers died three times) or a worker running other code than this process gives rows with
+the error but no journal entry, so the next start tries those runs again.
 """
 
 from __future__ import annotations
 
+import contextlib
 import csv
-import itertools
-import multiprocessing
+import dataclasses
+import fcntl
+import functools
+import hashlib
+import logging
+import math
 import os
+import subprocess
 import sys
 import time
-from dataclasses import asdict, replace
-from typing import Any, Dict, Iterable, List, Optional, Sequence, TextIO, Tuple
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any, Dict, Iterator, List, Optional, Sequence, TextIO, Tuple
 
-from ibev_energy.runner import REPORT_KEYS, Scenario, run_scenario
-from ibev_msgs_py import jsonio, provenance
+from ibev_energy.runner import (ENGINES, REPORT_KEYS, Scenario, run_scenario, scenario_dict,
+                                scenario_fields, vehicle_params)
+from ibev_msgs_py import catalogue, jsonio, provenance
 from ibev_msgs_py.jsonio import json_safe  # noqa: F401 (re-exported)
 
-CSV_COLUMNS = REPORT_KEYS + ("error",)
+#: Columns of every row besides the varied parameters (CSV and Parquet order).
+CSV_COLUMNS = REPORT_KEYS + ("error", "run_key", "vehicle", "design")
+#: Target length of one task (estimated seconds of runs).
+BATCH_S = 1.0
+#: Tasks per worker thread at least (load balance at the end, loss when a worker dies).
+TASKS_PER_WORKER = 4
+#: Cost model of a run for batching: build (linearize, design, filter) + per control step.
+EST_BUILD_S = 0.3
+EST_STEP_S = 6e-6
+JOURNAL = "journal.jsonl"
+PARQUET_DIR = "runs.parquet"
+PARQUET_PART_ROWS = 1000
+#: Seconds between fsyncs of the journal (a flush per line; the sync bounds a power loss).
+FSYNC_S = 2.0
+#: Seconds to wait for the first worker of an external cluster before saying so.
+WORKER_WAIT_S = 60.0
+
+_STR_COLUMNS = {"model", "design_model", "plant", "cycle", "estimator", "controller", "engine",
+                "code_commit", "package_versions", "params_sha256", "error", "run_key",
+                "vehicle", "design"}
+_BOOL_COLUMNS = {"noise", "code_dirty"}
+_INT_COLUMNS = {"seed", "steps", "grid_index"}
+
+
+class SweepBusy(RuntimeError):
+    """Another sweep is writing the same output directory."""
 
 
 def dumps_report(report: Dict[str, Any]) -> str:
@@ -35,119 +95,560 @@ def dumps_report(report: Dict[str, Any]) -> str:
 
 def grid(base: Scenario, models: Sequence[str], cycles: Sequence[str],
          estimators: Sequence[str], seeds: Sequence[int]) -> List[Scenario]:
-    """The scenarios of a sweep, validated (a bad name fails before anything runs)."""
-    for label, seq in (("models", models), ("cycles", cycles), ("estimators", estimators),
-                       ("seeds", seeds)):
-        if len(seq) == 0:
-            raise ValueError(f"--{label}: empty list, accepted at least one value")
+    """The scenarios of a command-line sweep (models x cycles x estimators x seeds, seeds
+    fastest), validated (a bad name fails before anything runs)."""
+    from ibev_energy.sweep_spec import cli_sweep
+    return list(cli_sweep(base, models, cycles, estimators, seeds).scenarios)
+
+
+# ------------------------------------------------------------------------------------------
+# Keys
+# ------------------------------------------------------------------------------------------
+
+@functools.lru_cache(maxsize=None)
+def code_identity() -> Dict[str, Any]:
+    """The code a result depends on: commit, dirty flag, a hash of the uncommitted changes
+    of tracked files (a dirty checkout is not its commit) and the package versions."""
+    code = provenance.code_version()
+    diff = None
+    if code["dirty"]:
+        try:
+            out = subprocess.run(["git", "-C", code["source"], "diff", "HEAD", "--binary"],
+                                 capture_output=True, timeout=provenance.GIT_TIMEOUT_S,
+                                 check=True)
+            diff = hashlib.sha256(out.stdout).hexdigest()
+        except (OSError, subprocess.SubprocessError):
+            diff = "unknown"
+    return {"commit": code["commit"], "dirty": code["dirty"], "diff_sha256": diff,
+            "packages": provenance.package_versions()}
+
+
+@functools.lru_cache(maxsize=256)
+def _file_sha256(path: str, mtime_ns: int, size: int) -> str:
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+def _cycle_file_sha256(cycle: str) -> Optional[str]:
+    """SHA-256 of a cycle given as a file (its bytes fix the run, not its path)."""
+    from ibev_profiles.cycles import SHIPPED, ALIASES
+    name = cycle.strip().lower()
+    if ALIASES.get(name, name) in SHIPPED or not os.path.isfile(cycle):
+        return None
+    st = os.stat(cycle)
+    return _file_sha256(os.path.realpath(cycle), st.st_mtime_ns, st.st_size)
+
+
+def run_key(scenario: Scenario, engine: str, code: Dict[str, Any],
+            _plain_cache: Optional[dict] = None) -> str:
+    """Content hash of one run: the resolved scenario, both resolved vehicles, a cycle
+    file's bytes, the engine and ``code`` (:func:`code_identity`).
+
+    The vehicle file's path is left out (its content is in the parameter sets), so the same
+    vehicle under another path is the same run.
+    """
+    params_design, params_plant = vehicle_params(scenario)
+    fields = scenario_fields(scenario)
+    fields.pop("vehicle", None)
+    doc = {"scenario": fields, "vehicle_design": _plain(params_design, _plain_cache),
+           "vehicle_plant": _plain(params_plant, _plain_cache),
+           "cycle_sha256": _cycle_file_sha256(scenario.cycle), "engine": engine, "code": code}
+    return hashlib.sha256(provenance.canonical_json(doc).encode()).hexdigest()
+
+
+def _plain(params, cache: Optional[dict]) -> Any:
+    """``params`` as plain JSON values (memoised by identity: nominal runs share sets)."""
+    if cache is None:
+        return json_safe(dataclasses.asdict(params))
+    hit = cache.get(id(params))
+    if hit is None or hit[0] is not params:
+        hit = cache[id(params)] = (params, json_safe(dataclasses.asdict(params)))
+    return hit[1]
+
+
+# ------------------------------------------------------------------------------------------
+# Journal and outputs
+# ------------------------------------------------------------------------------------------
+
+class Journal:
+    """The append-only record of finished runs (``journal.jsonl``), keyed by ``run_key``.
+
+    Opening reads what is there: a last line without its newline (a write cut short) is cut
+    off the file, a line that is not a JSON record is skipped (counted in ``bad_lines``),
+    and a key seen twice keeps its first record. Appending writes one whole line per run and
+    flushes it; the file is synced every :data:`FSYNC_S` and on close.
+    """
+
+    def __init__(self, path: Path):
+        self.path = Path(path)
+        self.records: Dict[str, Dict[str, Any]] = {}
+        self.bad_lines = 0
+        self.cut_bytes = 0
+        if self.path.exists():
+            data = self.path.read_bytes()
+            end = data.rfind(b"\n") + 1
+            if end < len(data):
+                self.cut_bytes = len(data) - end
+                with open(self.path, "r+b") as f:
+                    f.truncate(end)
+            for line in data[:end].splitlines():
+                rec = self._parse(line)
+                if rec is None:
+                    self.bad_lines += 1 if line.strip() else 0
+                else:
+                    self.records.setdefault(rec["run_key"], rec)
+        self._f = open(self.path, "ab")
+        self._synced = time.monotonic()
+
+    @staticmethod
+    def _parse(line: bytes) -> Optional[Dict[str, Any]]:
+        import json
+        try:
+            rec = json.loads(line)
+        except ValueError:
+            return None
+        if not isinstance(rec, dict) or not isinstance(rec.get("run_key"), str) \
+                or not isinstance(rec.get("report"), dict):
+            return None
+        return rec
+
+    def append(self, record: Dict[str, Any]) -> None:
+        key = record["run_key"]
+        if key in self.records:
+            return  # delivered twice (a rescheduled task): the first stays
+        self._f.write((dumps_report(record) + "\n").encode())
+        self._f.flush()
+        self.records[key] = record
+        if time.monotonic() - self._synced > FSYNC_S:
+            os.fsync(self._f.fileno())
+            self._synced = time.monotonic()
+
+    def close(self) -> None:
+        if not self._f.closed:
+            self._f.flush()
+            os.fsync(self._f.fileno())
+            self._f.close()
+
+
+def parquet_schema(columns: Sequence[str]):
+    """Arrow schema of a sweep's rows (fixed, so a part of failed runs has the same types)."""
+    import pyarrow as pa
     out = []
-    for m, c, e, s in itertools.product(models, cycles, estimators, seeds):
-        out.append(replace(base, model=m, design_model=None, cycle=c, estimator=e, seed=int(s)))
+    for c in columns:
+        if c in _STR_COLUMNS:
+            t = pa.string()
+        elif c in _BOOL_COLUMNS:
+            t = pa.bool_()
+        elif c in _INT_COLUMNS:
+            t = pa.int64()
+        else:
+            t = pa.float64()
+        out.append(pa.field(c, t))
+    return pa.schema(out)
+
+
+class OrderedOutputs:
+    """``runs.jsonl``, ``runs.csv`` and ``runs.parquet/``, written row by row in grid order.
+
+    Parameters
+    ----------
+    out_dir : Path
+    columns : sequence of str
+        CSV and Parquet columns (:data:`CSV_COLUMNS`, the varied parameters, ``grid_index``).
+    stream : text stream, optional
+        Echo of every JSON line (``ibev-sim --sweep --json``).
+    """
+
+    def __init__(self, out_dir: Path, columns: Sequence[str], stream: Optional[TextIO] = None):
+        self.columns = list(columns)
+        self.stream = stream
+        self._fj = open(out_dir / "runs.jsonl", "w", encoding="utf-8")
+        self._fc = open(out_dir / "runs.csv", "w", encoding="utf-8", newline="")
+        self._csv = csv.DictWriter(self._fc, fieldnames=self.columns, extrasaction="ignore")
+        self._csv.writeheader()
+        self._fc.flush()
+        self.parquet_dir = out_dir / PARQUET_DIR
+        self.parquet_dir.mkdir(exist_ok=True)
+        for old in self.parquet_dir.iterdir():  # this sweep's dataset replaces the last one
+            if old.name.startswith(("part-", ".part-")):
+                old.unlink()
+        self._schema = parquet_schema(self.columns)
+        self._buffer: List[Dict[str, Any]] = []
+        self._parts = 0
+
+    def write(self, row: Dict[str, Any]) -> None:
+        line = dumps_report(row)
+        self._fj.write(line + "\n")
+        self._fj.flush()
+        self._csv.writerow({k: ("" if row.get(k) is None else row.get(k)) for k in self.columns})
+        self._fc.flush()
+        if self.stream is not None:
+            self.stream.write(line + "\n")
+            self.stream.flush()
+        self._buffer.append({k: row.get(k) for k in self.columns})
+        if len(self._buffer) >= PARQUET_PART_ROWS:
+            self._flush_parquet()
+
+    def _flush_parquet(self) -> None:
+        if not self._buffer:
+            return
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+        table = pa.Table.from_pylist(self._buffer, schema=self._schema)
+        name = f"part-{self._parts:05d}.parquet"
+        tmp = self.parquet_dir / f".{name}.tmp"  # hidden: dataset readers skip it
+        pq.write_table(table, tmp)
+        os.replace(tmp, self.parquet_dir / name)
+        self._parts += 1
+        self._buffer = []
+
+    def close(self) -> None:
+        self._flush_parquet()
+        self._fj.close()
+        self._fc.close()
+
+
+@contextlib.contextmanager
+def _locked(out_dir: Path) -> Iterator[None]:
+    """Hold ``out_dir/.sweep.lock``: two sweeps never write one directory."""
+    f = open(out_dir / ".sweep.lock", "a+")
+    try:
+        fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        f.close()
+        raise SweepBusy(f"--out {out_dir}: another sweep is writing there; accepted a "
+                        f"directory no running sweep uses") from None
+    try:
+        yield
+    finally:
+        f.close()
+
+
+# ------------------------------------------------------------------------------------------
+# Tasks
+# ------------------------------------------------------------------------------------------
+
+def error_report(scenario: Scenario, engine: str, error: str) -> Dict[str, Any]:
+    """The row of a run without a result: its scenario fields and the error."""
+    dm, pl = scenario.resolved()
+    rep: Dict[str, Any] = {k: None for k in REPORT_KEYS}
+    rep.update(model=scenario.model, design_model=dm, plant=pl, cycle=scenario.cycle,
+               estimator=scenario.estimator, controller=scenario.controller,
+               noise=bool(scenario.noise), seed=int(scenario.seed),
+               rate_hz=float(scenario.rate_hz), engine=engine)
+    # the run built nothing: the hash covers the scenario alone
+    rep.update(provenance.report_fields({"scenario": scenario_fields(scenario)}))
+    rep["error"] = error
+    return rep
+
+
+def _worker_address() -> str:
+    try:
+        from distributed import get_worker
+        return get_worker().address
+    except (ImportError, ValueError):
+        return f"pid {os.getpid()}"
+
+
+def run_batch(items: Sequence[Tuple[str, Scenario]], engine: str,
+              code: Dict[str, Any]) -> Dict[str, Any]:
+    """One task: run each ``(run_key, scenario)`` in turn (on a worker, or in-process).
+
+    Returns ``{"worker": address, "rows": [(run_key, report, journal), ...]}``: ``report``
+    JSON-safe with ``error`` ('' on success); ``journal`` False where the result must not be
+    kept (this worker's code differs from ``code``, the code the keys were made with).
+    """
+    here = code_identity()
+    where = _worker_address()
+    if here != code:
+        msg = (f"code version mismatch: worker {where} runs commit {here['commit']} "
+               f"(dirty {here['dirty']}), the sweep's keys are for {code['commit']} "
+               f"(dirty {code['dirty']}); install the same code on every worker")
+        return {"worker": where,
+                "rows": [(k, json_safe(error_report(sc, engine, msg)), False) for k, sc in items]}
+    rows = []
+    for key, sc in items:
+        try:
+            rep = run_scenario(sc, engine=engine).report
+            rep["error"] = ""
+        except Exception as exc:  # recorded, the sweep goes on
+            rep = error_report(sc, engine, f"{type(exc).__name__}: {exc}")
+        rows.append((key, json_safe(rep), True))
+    return {"worker": where, "rows": rows}
+
+
+@functools.lru_cache(maxsize=256)
+def _cycle_duration_s(cycle: str) -> Optional[float]:
+    from ibev_profiles.cycles import load_cycle
+    try:
+        return float(load_cycle(cycle).duration_s)
+    except (ValueError, OSError):
+        return None
+
+
+def estimate_s(scenario: Scenario) -> float:
+    """Rough seconds of one run for batching (build plus steps; not a promise)."""
+    dur = _cycle_duration_s(scenario.cycle)
+    steps = 0.0 if dur is None else dur * float(scenario.rate_hz)
+    return EST_BUILD_S + EST_STEP_S * steps
+
+
+def plan_batches(items: Sequence[Tuple[str, Scenario]], threads: int,
+                 batch_s: float = BATCH_S) -> List[List[Tuple[str, Scenario]]]:
+    """Consecutive runs grouped into tasks of about ``batch_s`` estimated seconds, with at
+    least :data:`TASKS_PER_WORKER` tasks per thread where there are runs enough."""
+    if not items:
+        return []
+    cap = max(1, math.ceil(len(items) / (TASKS_PER_WORKER * max(1, threads))))
+    out: List[List[Tuple[str, Scenario]]] = []
+    cur: List[Tuple[str, Scenario]] = []
+    cost = 0.0
+    for item in items:
+        cur.append(item)
+        cost += estimate_s(item[1])
+        if cost >= batch_s or len(cur) >= cap:
+            out.append(cur)
+            cur, cost = [], 0.0
+    if cur:
+        out.append(cur)
     return out
 
 
-def _worker(args: Tuple[int, Scenario, str]) -> Tuple[int, Dict[str, Any]]:
-    idx, sc, engine = args
+def default_jobs() -> int:
+    """The cores this process may use."""
     try:
-        rep = run_scenario(sc, engine=engine).report
-        rep["error"] = ""
-    except Exception as exc:  # recorded, the sweep goes on
-        dm, pl = sc.resolved()
-        rep = {k: None for k in REPORT_KEYS}
-        rep.update(model=sc.model, design_model=dm, plant=pl, cycle=sc.cycle,
-                   estimator=sc.estimator, controller=sc.controller, noise=sc.noise,
-                   seed=sc.seed, rate_hz=sc.rate_hz, engine=engine)
-        # the vehicle was not resolved: the hash covers the scenario alone
-        rep.update(provenance.report_fields({"scenario": asdict(sc)}))
-        rep["error"] = f"{type(exc).__name__}: {exc}"
-    return idx, rep
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # pragma: no cover (not Linux)
+        return os.cpu_count() or 1
 
 
-def _warm(engine: str) -> None:
-    """Compile the fast loop once in the parent so forked workers inherit it."""
-    if engine == "fast":
-        from ibev_energy import fastloop
-        fastloop.warm_up()
+@contextlib.contextmanager
+def connect(scheduler: Optional[str], jobs: Optional[int], note) -> Iterator[Tuple[Any, int]]:
+    """A Dask client and its worker threads: to ``scheduler``, or to a new LocalCluster of
+    ``jobs`` single-thread worker processes (closed on exit, workers included)."""
+    from distributed import Client, LocalCluster
+    if scheduler:
+        client = Client(scheduler, timeout=f"{WORKER_WAIT_S}s")
+        try:
+            try:
+                client.wait_for_workers(1, timeout=WORKER_WAIT_S)
+            except TimeoutError:
+                note(f"no worker on {scheduler} after {WORKER_WAIT_S:g} s; the runs wait "
+                     f"for workers to join")
+            yield client, max(1, sum(client.nthreads().values()))
+        finally:
+            client.close()
+        return
+    n = int(jobs or default_jobs())
+    tracker_was_running = _resource_tracker_pid() is not None
+    cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
+                           dashboard_address=None, silence_logs=logging.ERROR)
+    try:
+        client = Client(cluster)
+        try:
+            yield client, n
+        finally:
+            client.close()
+    finally:
+        cluster.close()
+        if not tracker_was_running:
+            _stop_resource_tracker()
 
 
-def run_sweep(scenarios: Sequence[Scenario], out_dir, jobs: int = 2, engine: str = "fast",
-              stream: Optional[TextIO] = None, quiet: bool = False) -> List[Dict[str, Any]]:
-    """Run every scenario, write ``runs.jsonl`` and ``runs.csv`` in ``out_dir``.
+def _resource_tracker_pid() -> Optional[int]:
+    from multiprocessing import resource_tracker
+    return getattr(getattr(resource_tracker, "_resource_tracker", None), "_pid", None)
+
+
+def _stop_resource_tracker() -> None:
+    """Stop the helper process that starting worker processes left behind (multiprocessing's
+    resource tracker): a sweep leaves no process of its own running when it returns."""
+    from multiprocessing import resource_tracker
+    stop = getattr(getattr(resource_tracker, "_resource_tracker", None), "_stop", None)
+    if stop is not None:
+        stop()
+
+
+# ------------------------------------------------------------------------------------------
+# The sweep
+# ------------------------------------------------------------------------------------------
+
+def _progress_bar(total: int, initial: int, enabled: bool):
+    if not enabled:
+        return None
+    from tqdm import tqdm
+    return tqdm(total=total, initial=initial, unit="run", file=sys.stderr, smoothing=0.1,
+                dynamic_ncols=True, desc="sweep")
+
+
+def run_sweep(scenarios: Sequence[Scenario], out_dir, jobs: Optional[int] = None,
+              engine: str = "fast", stream: Optional[TextIO] = None, quiet: bool = False,
+              scheduler: Optional[str] = None, param_names: Sequence[str] = (),
+              batch_s: float = BATCH_S, progress: Optional[bool] = None) -> List[Dict[str, Any]]:
+    """Run every scenario not already in ``out_dir``'s journal on Dask; write the outputs.
 
     Parameters
     ----------
     scenarios : sequence of Scenario
+        The grid, in output order (``ibev_energy.sweep_spec``).
     out_dir : path-like
-        Created if missing.
-    jobs : int
-        Worker processes (>= 1); 1 runs in this process.
+        Created if missing; holds the journal and the outputs (module docstring).
+    jobs : int, optional
+        Worker processes of the LocalCluster (default: the usable cores); not with
+        ``scheduler``.
     engine : {"fast", "reference"}
     stream : text stream, optional
-        Where one JSON line per finished run is also echoed (e.g. stdout), in grid order.
+        Where every JSON line is echoed too, in grid order (e.g. stdout).
     quiet : bool
-        No progress lines on stderr.
+        Nothing on stderr but errors.
+    scheduler : str, optional
+        ``tcp://HOST:PORT`` of a running Dask scheduler.
+    param_names : sequence of str
+        Vehicle parameters the sweep varies (one column each).
+    batch_s : float
+        Target estimated seconds per task (0: one run per task).
+    progress : bool, optional
+        tqdm bar on stderr; default: when stderr is a terminal and not ``quiet``.
 
     Returns
     -------
     list of dict
-        The reports in grid order (each with an ``error`` field, empty on success).
+        The rows in grid order (each with ``error``, empty on success).
     """
-    if int(jobs) < 1:
+    catalogue.accepted("engine", engine, ENGINES)
+    if jobs is not None and int(jobs) < 1:
         raise ValueError(f"jobs: {jobs!r}, accepted an integer >= 1")
-    os.makedirs(out_dir, exist_ok=True)
-    jsonl_path = os.path.join(out_dir, "runs.jsonl")
-    csv_path = os.path.join(out_dir, "runs.csv")
-    total = len(scenarios)
+    if scheduler and jobs is not None:
+        raise ValueError("jobs: not accepted with a scheduler (its workers are the cluster's)")
+    if not (batch_s >= 0.0 and math.isfinite(batch_s)):
+        raise ValueError(f"batch_s: {batch_s!r}, accepted a finite number >= 0")
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    _warm(engine)
-    tasks = [(i, sc, engine) for i, sc in enumerate(scenarios)]
-    results: Dict[int, Dict[str, Any]] = {}
-    next_out = 0
-    ordered: List[Dict[str, Any]] = []
-    with open(jsonl_path, "w", encoding="utf-8") as fj, \
-            open(csv_path, "w", encoding="utf-8", newline="") as fc:
-        writer = csv.DictWriter(fc, fieldnames=list(CSV_COLUMNS), extrasaction="ignore")
-        writer.writeheader()
 
-        def flush():
-            nonlocal next_out
-            while next_out in results:
-                rep = results.pop(next_out)
-                line = dumps_report(rep)
-                fj.write(line + "\n")
-                fj.flush()
-                writer.writerow({k: ("" if rep.get(k) is None else rep.get(k))
-                                 for k in CSV_COLUMNS})
-                fc.flush()
-                if stream is not None:
-                    stream.write(line + "\n")
-                    stream.flush()
-                ordered.append(rep)
-                next_out += 1
+    def note(msg: str) -> None:
+        if not quiet:
+            if bar is not None:
+                bar.write(f"[ibev-sim] {msg}", file=sys.stderr)
+            else:
+                sys.stderr.write(f"[ibev-sim] {msg}\n")
+                sys.stderr.flush()
 
-        def note(i, rep, done):
-            if quiet:
-                return
-            status = "FAILED " + rep["error"] if rep.get("error") else \
-                f"E4 {rep['E4_Wh']:.2f} Wh, {rep['wall_s']:.2f} s"
-            sys.stderr.write(f"[ibev-sim] sweep {done}/{total} ({time.perf_counter() - t0:.1f} s): "
-                             f"{scenarios[i].label()}: {status}\n")
-            sys.stderr.flush()
+    bar = None
+    with _locked(out):
+        code = code_identity()
+        cache: dict = {}
+        keys = [run_key(sc, engine, code, cache) for sc in scenarios]
+        positions: Dict[str, List[int]] = {}
+        for i, k in enumerate(keys):
+            positions.setdefault(k, []).append(i)
+        journal = Journal(out / JOURNAL)
+        if journal.cut_bytes:
+            note(f"{out / JOURNAL}: cut {journal.cut_bytes} bytes of an unfinished last line "
+                 f"(that run is run again)")
+        if journal.bad_lines:
+            note(f"{out / JOURNAL}: skipped {journal.bad_lines} unreadable line(s)")
+        columns = list(CSV_COLUMNS) + list(param_names) + ["grid_index"]
+        total = len(scenarios)
+        rows: List[Optional[Dict[str, Any]]] = [None] * total
+        state = {"next": 0, "done": 0, "resumed": 0}
+        outputs = OrderedOutputs(out, columns, stream)
 
-        if int(jobs) == 1 or total == 1:
-            it: Iterable = map(_worker, tasks)
-            pool = None
-        else:
-            ctx = multiprocessing.get_context("fork")
-            pool = ctx.Pool(processes=min(int(jobs), total))
-            it = pool.imap_unordered(_worker, tasks)
+        def deliver(key: str, report: Dict[str, Any]) -> int:
+            for i in positions[key]:
+                rows[i] = _row(i, scenarios[i], key, report, param_names, cache)
+            while state["next"] < total and rows[state["next"]] is not None:
+                outputs.write(rows[state["next"]])
+                state["next"] += 1
+            state["done"] += len(positions[key])
+            return len(positions[key])
+
+        todo: List[Tuple[str, Scenario]] = []
         try:
-            for done, (i, rep) in enumerate(it, start=1):
-                results[i] = rep
-                note(i, rep, done)
-                flush()
+            for key in positions:
+                rec = journal.records.get(key)
+                if rec is not None:
+                    deliver(key, rec["report"])
+                else:
+                    todo.append((key, scenarios[positions[key][0]]))
+            resumed = state["resumed"] = state["done"]
+            if resumed:
+                note(f"sweep: {resumed} of {total} runs already in {out / JOURNAL}; "
+                     f"{total - resumed} to run")
+            show = (not quiet and sys.stderr.isatty()) if progress is None else progress
+            bar = _progress_bar(total, resumed, show)
+            if todo:
+                _execute(todo, engine, code, scheduler, jobs, batch_s, journal, deliver,
+                         scenarios, positions, note, bar, t0, state, total)
         finally:
-            if pool is not None:
-                pool.close()
-                pool.join()
-    return ordered
+            if bar is not None:
+                bar.close()
+                bar = None
+            outputs.close()
+            journal.close()
+    failed = sum(1 for r in rows if r is not None and r.get("error"))
+    note(f"sweep: {total} runs ({state['resumed']} from the journal), {failed} failed, "
+         f"{time.perf_counter() - t0:.1f} s; wrote "
+         f"{out}/runs.jsonl, runs.csv and {PARQUET_DIR}/")
+    return [r for r in rows if r is not None]
+
+
+def _execute(todo, engine, code, scheduler, jobs, batch_s, journal, deliver, scenarios,
+             positions, note, bar, t0, state, total) -> None:
+    """Submit the batches of ``todo`` and take in their results as they finish."""
+    from distributed import as_completed
+    with connect(scheduler, jobs, note) as (client, threads):
+        batches = plan_batches(todo, threads, batch_s)
+        note(f"sweep: {len(todo)} runs in {len(batches)} tasks on "
+             f"{scheduler or f'a LocalCluster of {threads} worker(s)'}")
+        futures = {client.submit(run_batch, b, engine, code, pure=False): b for b in batches}
+        for fut in as_completed(futures):
+            batch = futures.pop(fut)
+            try:
+                res = fut.result()
+            except Exception as exc:  # the task is lost (its workers died): not journaled
+                msg = f"{type(exc).__name__}: {exc}"
+                res = {"worker": "", "rows": [(k, json_safe(error_report(sc, engine, msg)),
+                                               False) for k, sc in batch]}
+            for key, report, keep in res["rows"]:
+                if keep:
+                    journal.append({"run_key": key, "report": report, "worker": res["worker"],
+                                    "finished_utc": datetime.now(timezone.utc).isoformat(),
+                                    "scenario": scenario_record(
+                                        scenarios[positions[key][0]])})
+                n = deliver(key, report)
+                if bar is not None:
+                    bar.update(n)
+                    if report.get("error"):
+                        bar.write(f"[ibev-sim] FAILED {scenarios[positions[key][0]].label()}: "
+                                  f"{report['error']}", file=sys.stderr)
+                else:
+                    sc = scenarios[positions[key][0]]
+                    status = ("FAILED " + report["error"] if report.get("error") else
+                              f"E4 {report['E4_Wh']:.2f} Wh, {report['wall_s']:.2f} s")
+                    note(f"sweep {state['done']}/{total} ({time.perf_counter() - t0:.1f} s): "
+                         f"{sc.label()}: {status}")
+
+
+def scenario_record(sc: Scenario) -> Dict[str, Any]:
+    """Every field of a scenario as JSON values (the overrides as a mapping)."""
+    d = scenario_dict(sc)
+    d["overrides"] = {k: v for k, v in d["overrides"]}
+    return json_safe(d)
+
+
+def _row(index: int, sc: Scenario, key: str, report: Dict[str, Any],
+         param_names: Sequence[str], cache: dict) -> Dict[str, Any]:
+    """One output row: the report, the run's identity, its varied parameters and, for the
+    JSON lines, the full scenario and both resolved vehicles."""
+    row = {k: report.get(k) for k in REPORT_KEYS}
+    row["error"] = report.get("error") or ""
+    row.update(run_key=key, vehicle=sc.vehicle, design=sc.design)
+    given = dict(sc.overrides)
+    for name in param_names:
+        row[name] = given.get(name)
+    row["grid_index"] = index
+    params_design, params_plant = vehicle_params(sc)
+    row["scenario"] = scenario_record(sc)
+    row["vehicle_design"] = _plain(params_design, cache)
+    row["vehicle_plant"] = _plain(params_plant, cache)
+    return row
