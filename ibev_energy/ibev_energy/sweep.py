@@ -7,8 +7,8 @@ worker processes, one thread each); with ``scheduler="tcp://HOST:PORT"`` it runs
 cluster (``dask scheduler`` plus any number of ``dask worker``). Runs are grouped into tasks
 of consecutive grid runs, about :data:`BATCH_S` seconds of estimated work each and at least
 :data:`TASKS_PER_WORKER` tasks per worker thread: Dask's per-task cost (about 1 ms) is then
-below 0.3 % of even the shortest runs (a flat-cycle run is about 0.3 s, mostly the
-linearization and design), a killed worker loses at most one task, and the last tasks of a
+below 1 % of even the shortest runs (a flat-cycle run is 0.1-0.3 s, mostly the
+linearization and design; an NEDC run 0.4-1.5 s), a killed worker loses at most one task, and the last tasks of a
 sweep are short enough to spread over every worker.
 
 What is written
@@ -67,8 +67,8 @@ BATCH_S = 1.0
 #: Tasks per worker thread at least (load balance at the end, loss when a worker dies).
 TASKS_PER_WORKER = 4
 #: Cost model of a run for batching: build (linearize, design, filter) + per control step.
-EST_BUILD_S = 0.3
-EST_STEP_S = 6e-6
+EST_BUILD_S = 0.15
+EST_STEP_S = 4e-6
 JOURNAL = "journal.jsonl"
 PARQUET_DIR = "runs.parquet"
 PARQUET_PART_ROWS = 1000
@@ -123,35 +123,37 @@ def code_identity() -> Dict[str, Any]:
             "packages": provenance.package_versions()}
 
 
-@functools.lru_cache(maxsize=256)
-def _file_sha256(path: str, mtime_ns: int, size: int) -> str:
-    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
-
-
-def _cycle_file_sha256(cycle: str) -> Optional[str]:
-    """SHA-256 of a cycle given as a file (its bytes fix the run, not its path)."""
-    from ibev_profiles.cycles import SHIPPED, ALIASES
+def _cycle_file_sha256(cycle: str, cache: Optional[dict]) -> Optional[str]:
+    """SHA-256 of a cycle given as a file (its bytes fix the run, not its path); read once
+    per ``cache`` (one sweep)."""
+    from ibev_profiles.cycles import ALIASES, SHIPPED
     name = cycle.strip().lower()
     if ALIASES.get(name, name) in SHIPPED or not os.path.isfile(cycle):
         return None
-    st = os.stat(cycle)
-    return _file_sha256(os.path.realpath(cycle), st.st_mtime_ns, st.st_size)
+    if cache is not None and ("cycle", cycle) in cache:
+        return cache[("cycle", cycle)]
+    digest = hashlib.sha256(Path(cycle).read_bytes()).hexdigest()
+    if cache is not None:
+        cache[("cycle", cycle)] = digest
+    return digest
 
 
 def run_key(scenario: Scenario, engine: str, code: Dict[str, Any],
-            _plain_cache: Optional[dict] = None) -> str:
+            cache: Optional[dict] = None) -> str:
     """Content hash of one run: the resolved scenario, both resolved vehicles, a cycle
     file's bytes, the engine and ``code`` (:func:`code_identity`).
 
     The vehicle file's path is left out (its content is in the parameter sets), so the same
-    vehicle under another path is the same run.
+    vehicle under another path is the same run. ``cache`` (a dict kept for one sweep) saves
+    converting shared parameter sets and reading a cycle file again.
     """
     params_design, params_plant = vehicle_params(scenario)
     fields = scenario_fields(scenario)
     fields.pop("vehicle", None)
-    doc = {"scenario": fields, "vehicle_design": _plain(params_design, _plain_cache),
-           "vehicle_plant": _plain(params_plant, _plain_cache),
-           "cycle_sha256": _cycle_file_sha256(scenario.cycle), "engine": engine, "code": code}
+    doc = {"scenario": fields, "vehicle_design": _plain(params_design, cache),
+           "vehicle_plant": _plain(params_plant, cache),
+           "cycle_sha256": _cycle_file_sha256(scenario.cycle, cache), "engine": engine,
+           "code": code}
     return hashlib.sha256(provenance.canonical_json(doc).encode()).hexdigest()
 
 
