@@ -442,8 +442,9 @@ def connect(scheduler: Optional[str], jobs: Optional[int], note) -> Iterator[Tup
         return
     n = int(jobs or default_jobs())
     tracker_was_running = _resource_tracker_pid() is not None
-    cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
-                           dashboard_address=None, silence_logs=logging.ERROR)
+    with _workers_ignore_sigint():
+        cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
+                               dashboard_address=None, silence_logs=logging.ERROR)
     try:
         client = Client(cluster)
         try:
@@ -454,6 +455,23 @@ def connect(scheduler: Optional[str], jobs: Optional[int], note) -> Iterator[Tup
         cluster.close()
         if not tracker_was_running:
             _stop_resource_tracker()
+
+
+@contextlib.contextmanager
+def _workers_ignore_sigint() -> Iterator[None]:
+    """Start worker processes with SIGINT ignored (an ignored signal stays ignored in a
+    child): a Ctrl-C reaches the whole foreground group, and only this process should act
+    on it, closing the cluster in order instead of every worker dying with a traceback."""
+    import signal
+    import threading
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    old = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, old)
 
 
 def _resource_tracker_pid() -> Optional[int]:
@@ -478,8 +496,11 @@ def _progress_bar(total: int, initial: int, enabled: bool):
     if not enabled:
         return None
     from tqdm import tqdm
+    # runs/s always (tqdm's default turns a slow rate into s/run)
     return tqdm(total=total, initial=initial, unit="run", file=sys.stderr, smoothing=0.1,
-                dynamic_ncols=True, desc="sweep")
+                dynamic_ncols=True, desc="sweep",
+                bar_format="{desc}: {percentage:3.0f}%|{bar}| {n_fmt}/{total_fmt} "
+                           "[{elapsed}<{remaining}, {rate_noinv_fmt}]")
 
 
 def run_sweep(scenarios: Sequence[Scenario], out_dir, jobs: Optional[int] = None,
