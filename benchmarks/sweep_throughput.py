@@ -1,0 +1,203 @@
+#!/usr/bin/env python3
+"""Benchmark: sweep throughput, serial against Dask (a LocalCluster and a separate cluster).
+
+Run from the repository root::
+
+    .venv/bin/python benchmarks/sweep_throughput.py            # 200 runs (several minutes)
+    .venv/bin/python benchmarks/sweep_throughput.py --runs 10  # a smoke run
+
+The sweep: ``--runs`` NEDC runs cycling through the six speed models (SMK-1, SMK-2,
+IMK-1..4; Kalman filter, measurement noise, a seed per pass through the models). It is run
+three ways, and each is timed from the first run submitted to the last result written:
+
+* ``serial``: ``run_scenario(sc, engine="fast")`` in a loop in this process, after one
+  untimed warm-up (the compiled loop loaded);
+* ``local``: ``ibev_energy.sweep.run_sweep`` on a fresh LocalCluster of ``--jobs``
+  single-thread worker processes (the cluster's start and the workers' first compiled-loop
+  load are inside the time: a sweep pays them every time);
+* ``scheduler``: ``run_sweep`` against ``dask scheduler`` and ``--jobs`` ``dask worker``
+  processes on 127.0.0.1 started beforehand (their start is outside the time: they are a
+  service that outlives sweeps; their first compiled-loop load is inside).
+
+Printed: runs/s of each and the ratio to serial, the peak RSS (VmHWM) of every worker, and
+whether the three agree on every energy bit for bit. The last line is one JSON object.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+SPEED_MODELS = ("SMK-1", "SMK-2", "IMK-1", "IMK-2", "IMK-3", "IMK-4")
+START_TIMEOUT_S = 300.0
+SWEEP_TIMEOUT_S = 3600.0
+
+
+def scenarios(n):
+    from ibev_energy.runner import Scenario
+    return [Scenario(model=SPEED_MODELS[i % len(SPEED_MODELS)], cycle="nedc",
+                     estimator="kalman", noise=True, seed=i // len(SPEED_MODELS))
+            for i in range(n)]
+
+
+def peak_rss_mb(pid):
+    """VmHWM of a live process, MB (None once it has gone)."""
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024.0
+    except OSError:
+        return None
+    return None
+
+
+class WorkerWatch(threading.Thread):
+    """Peak RSS of this process's LocalCluster workers (spawned children), polled until
+    stopped: they are gone when ``run_sweep`` returns."""
+
+    def __init__(self, period_s=0.2):
+        super().__init__(daemon=True)
+        self.period_s = period_s
+        self.peaks = {}
+        self._stop_evt = threading.Event()
+
+    def run(self):
+        import psutil
+        me = psutil.Process()
+        while not self._stop_evt.wait(self.period_s):
+            for child in me.children(recursive=True):
+                try:
+                    if "spawn_main" not in " ".join(child.cmdline()):
+                        continue
+                except psutil.Error:
+                    continue
+                mb = peak_rss_mb(child.pid)
+                if mb is not None:
+                    self.peaks[child.pid] = max(mb, self.peaks.get(child.pid, 0.0))
+
+    def stop(self):
+        self._stop_evt.set()
+        self.join()
+
+
+def energies(rows):
+    return [(r.get("E4_Wh"), r.get("J1"), r.get("distance_km")) for r in rows]
+
+
+def run_serial(scs):
+    from ibev_energy import fastloop
+    from ibev_energy.runner import run_scenario
+    from ibev_msgs_py.jsonio import json_safe
+    fastloop.warm_up()
+    t0 = time.perf_counter()
+    rows = [json_safe(run_scenario(sc, engine="fast").report) for sc in scs]
+    return time.perf_counter() - t0, rows
+
+
+def run_local(scs, jobs, out):
+    from ibev_energy.sweep import run_sweep
+    watch = WorkerWatch()
+    watch.start()
+    t0 = time.perf_counter()
+    try:
+        rows = run_sweep(scs, out, jobs=jobs, quiet=True, progress=False)
+    finally:
+        watch.stop()
+    return time.perf_counter() - t0, rows, sorted(watch.peaks.values())
+
+
+def run_scheduler(scs, jobs, out, base):
+    from distributed import Client
+    from ibev_energy.sweep import run_sweep
+    from ibev_msgs_py import procs
+    dask = Path(sys.executable).parent / "dask"
+    sched_file = base / "scheduler.json"
+    children = [procs.Child([dask, "scheduler", "--host", "127.0.0.1", "--port", "0",
+                             "--no-dashboard", "--scheduler-file", sched_file],
+                            log_dir=base / "logs", name="dask-scheduler", own_group=False)]
+    try:
+        t_end = time.monotonic() + START_TIMEOUT_S
+        while not (sched_file.exists() and "address" in sched_file.read_text()):
+            if time.monotonic() > t_end or not children[0].running():
+                raise RuntimeError("dask scheduler did not start\n" + children[0].describe())
+            time.sleep(0.1)
+        address = json.loads(sched_file.read_text())["address"]
+        for i in range(jobs):
+            children.append(procs.Child(
+                [dask, "worker", address, "--nthreads", "1", "--nworkers", "1", "--no-nanny",
+                 "--no-dashboard", "--name", f"w{i}", "--local-directory", base / f"w{i}"],
+                log_dir=base / "logs", name=f"dask-worker-{i}", own_group=False))
+        with Client(address, timeout="120s") as client:
+            client.wait_for_workers(jobs, timeout=START_TIMEOUT_S)
+        t0 = time.perf_counter()
+        rows = run_sweep(scs, out, scheduler=address, quiet=True, progress=False)
+        took = time.perf_counter() - t0
+        peaks = sorted(peak_rss_mb(c.pid) or 0.0 for c in children[1:])
+        return took, rows, peaks
+    finally:
+        for c in reversed(children):
+            c.stop()
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--runs", type=int, default=200, help="runs in the sweep (default 200)")
+    ap.add_argument("--jobs", type=int, default=2, help="workers of both clusters (default 2)")
+    ap.add_argument("--out", default=None, help="folder for the sweeps' outputs (default: "
+                                                "a temporary one, removed)")
+    args = ap.parse_args(argv)
+    if args.runs < 1 or args.jobs < 1:
+        ap.error("--runs and --jobs: accepted integers >= 1")
+    tmp = None
+    if args.out is None:
+        tmp = tempfile.TemporaryDirectory(prefix="ibev-sweep-bench-")
+        base = Path(tmp.name)
+    else:
+        base = Path(args.out)
+        base.mkdir(parents=True, exist_ok=True)
+    try:
+        scs = scenarios(args.runs)
+        serial_s, serial_rows = run_serial(scs)
+        local_s, local_rows, local_rss = run_local(scs, args.jobs, base / "local")
+        sched_s, sched_rows, sched_rss = run_scheduler(scs, args.jobs, base / "scheduler",
+                                                       base / "cluster")
+    finally:
+        if tmp is not None:
+            tmp.cleanup()
+    n = len(scs)
+    res = {
+        "runs": n, "jobs": args.jobs, "cycle": "nedc", "models": list(SPEED_MODELS),
+        "serial_s": serial_s, "local_s": local_s, "scheduler_s": sched_s,
+        "serial_runs_per_s": n / serial_s, "local_runs_per_s": n / local_s,
+        "scheduler_runs_per_s": n / sched_s,
+        "ratio_local_vs_serial": serial_s / local_s,
+        "ratio_scheduler_vs_serial": serial_s / sched_s,
+        "peak_rss_mb_local_workers": local_rss, "peak_rss_mb_scheduler_workers": sched_rss,
+        "failed": {"serial": 0,
+                   "local": sum(1 for r in local_rows if r.get("error")),
+                   "scheduler": sum(1 for r in sched_rows if r.get("error"))},
+        "energies_equal": energies(serial_rows) == energies(local_rows) == energies(sched_rows),
+        "cpu_count": os.cpu_count(),
+    }
+    print(f"{n} NEDC runs, {args.jobs} workers")
+    for name in ("serial", "local", "scheduler"):
+        ratio = "" if name == "serial" else \
+            f"  ({res[f'ratio_{name}_vs_serial']:.2f} x serial)"
+        print(f"  {name:<9} {res[f'{name}_s']:8.1f} s  {res[f'{name}_runs_per_s']:6.2f} runs/s"
+              f"{ratio}")
+    print("  peak RSS per worker, MB: local " +
+          ", ".join(f"{v:.0f}" for v in local_rss) + "; scheduler " +
+          ", ".join(f"{v:.0f}" for v in sched_rss))
+    print(f"  energies equal bit for bit: {res['energies_equal']}")
+    print(json.dumps(res))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
