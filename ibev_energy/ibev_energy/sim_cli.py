@@ -219,6 +219,10 @@ def _sweep(parser: argparse.ArgumentParser, args) -> int:
     except sweep.SweepBusy as exc:
         sys.stderr.write(f"ibev-sim: error: {exc}\n")
         return 2
+    except OSError as exc:  # no scheduler at that address (finished runs are kept)
+        sys.stderr.write(f"ibev-sim: error: --scheduler {args.scheduler}: {exc}\n"
+                         if args.scheduler else f"ibev-sim: error: {exc}\n")
+        return 2
     except KeyboardInterrupt:
         sys.stderr.write(f"ibev-sim: interrupted; finished runs are kept in {args.out}/"
                          f"{sweep.JOURNAL}: the same command runs the rest\n")

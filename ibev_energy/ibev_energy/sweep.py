@@ -76,7 +76,11 @@ PARQUET_PART_ROWS = 1000
 FSYNC_S = 2.0
 #: Seconds to wait for the first worker of an external cluster before saying so.
 WORKER_WAIT_S = 60.0
+#: Seconds to keep trying to reach an external scheduler.
+CONNECT_TIMEOUT_S = 30.0
 
+#: The nested parts of a JSON line (not in CSV or Parquet, not in run_sweep's return).
+_NESTED = ("scenario", "vehicle_design", "vehicle_plant")
 _STR_COLUMNS = {"model", "design_model", "plant", "cycle", "estimator", "controller", "engine",
                 "code_commit", "package_versions", "params_sha256", "error", "run_key",
                 "vehicle", "design"}
@@ -196,8 +200,8 @@ class Journal:
                 rec = self._parse(line)
                 if rec is None:
                     self.bad_lines += 1 if line.strip() else 0
-                else:
-                    self.records.setdefault(rec["run_key"], rec)
+                else:  # the report is all a sweep needs of an old record (memory)
+                    self.records.setdefault(rec["run_key"], {"report": rec["report"]})
         self._f = open(self.path, "ab")
         self._synced = time.monotonic()
 
@@ -219,7 +223,7 @@ class Journal:
             return  # delivered twice (a rescheduled task): the first stays
         self._f.write((dumps_report(record) + "\n").encode())
         self._f.flush()
-        self.records[key] = record
+        self.records[key] = {"report": record["report"]}
         if time.monotonic() - self._synced > FSYNC_S:
             os.fsync(self._f.fileno())
             self._synced = time.monotonic()
@@ -429,7 +433,7 @@ def connect(scheduler: Optional[str], jobs: Optional[int], note) -> Iterator[Tup
     ``jobs`` single-thread worker processes (closed on exit, workers included)."""
     from distributed import Client, LocalCluster
     if scheduler:
-        client = Client(scheduler, timeout=f"{WORKER_WAIT_S}s")
+        client = Client(scheduler, timeout=f"{CONNECT_TIMEOUT_S}s")
         try:
             try:
                 client.wait_for_workers(1, timeout=WORKER_WAIT_S)
@@ -535,7 +539,8 @@ def run_sweep(scenarios: Sequence[Scenario], out_dir, jobs: Optional[int] = None
     Returns
     -------
     list of dict
-        The rows in grid order (each with ``error``, empty on success).
+        The rows in grid order (each with ``error``, empty on success), without the nested
+        scenario and vehicles of the JSON lines.
     """
     catalogue.accepted("engine", engine, ENGINES)
     if jobs is not None and int(jobs) < 1:
@@ -580,7 +585,10 @@ def run_sweep(scenarios: Sequence[Scenario], out_dir, jobs: Optional[int] = None
             for i in positions[key]:
                 rows[i] = _row(i, scenarios[i], key, report, param_names, cache)
             while state["next"] < total and rows[state["next"]] is not None:
-                outputs.write(rows[state["next"]])
+                i = state["next"]
+                outputs.write(rows[i])
+                # written: keep the flat row only (a sweep of 10^5 runs stays in memory)
+                rows[i] = {k: v for k, v in rows[i].items() if k not in _NESTED}
                 state["next"] += 1
             state["done"] += len(positions[key])
             return len(positions[key])

@@ -442,6 +442,8 @@ def cli_sweep(base: Scenario, models: Sequence[str], cycles: Sequence[str],
                        ("seeds", seeds)):
         if len(seq) == 0:
             raise SpecError(f"--{label}: empty list, accepted at least one value")
+    for c in dict.fromkeys(cycles):
+        _cycle("--cycles", c, Path.cwd())
     out = []
     for m, c, e, s in itertools.product(models, cycles, estimators, seeds):
         out.append(replace(base, model=m, design_model=None, cycle=c, estimator=e, seed=int(s)))
