@@ -23,10 +23,11 @@ exactly this order (the ROS runtime follows the same order and must reproduce th
 Construction (:func:`build`): the plant ``Plant(make_model(plant), default_params_for(plant),
 dt_s, NoiseSpec(r_vv, noise), seed)``; the design ``linearize(design_model,
 default_params_for(design_model), speed_kmh=60)`` (a scenario's ``vehicle`` and
-``overrides`` replace those parameter sets, :func:`vehicle_params`); the controller :func:`make_controller`
-(LQI or PI with the plant's drive current limits in the anti-windup); the estimator
-``make_estimator(kind, lin, dt_s, r_ww, r_vv, x0=plant.state_as(lin.state_names))`` (the
-true initial state: standstill, full battery); ``Reference(load_cycle(cycle), dt_s)``.
+``overrides`` replace those parameter sets, :func:`vehicle_params`); the controller
+:func:`make_controller` (LQI or PI with the plant's drive current limits in the
+anti-windup); the estimator ``make_estimator(kind, lin, dt_s, r_ww, r_vv,
+x0=plant.state_as(lin.state_names))`` (the true initial state: standstill, full battery);
+``Reference(load_cycle(cycle), dt_s)``.
 
 After the loop the plant stands at ``t_n = n_steps * dt_s`` and its bookkeeping covers
 [0, t_n]: energies, J1-J4 and the distance (``distance_m``, int v dt) are the plant's own

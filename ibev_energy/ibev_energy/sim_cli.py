@@ -173,8 +173,9 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
 
 
 def dumps_report(report: dict) -> str:
-    from ibev_energy.sweep import dumps_report as dumps
-    return dumps(report)
+    """One report as a single strict-JSON line (NaN as null, key order kept)."""
+    from ibev_msgs_py import jsonio
+    return jsonio.dumps(report, indent=None)
 
 
 def _sweep(parser: argparse.ArgumentParser, args) -> int:

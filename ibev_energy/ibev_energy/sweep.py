@@ -8,8 +8,8 @@ cluster (``dask scheduler`` plus any number of ``dask worker``). Runs are groupe
 of consecutive grid runs, about :data:`BATCH_S` seconds of estimated work each and at least
 :data:`TASKS_PER_WORKER` tasks per worker thread: Dask's per-task cost (about 1 ms) is then
 below 1 % of even the shortest runs (a flat-cycle run is 0.1-0.3 s, mostly the
-linearization and design; an NEDC run 0.4-1.5 s), a killed worker loses at most one task, and the last tasks of a
-sweep are short enough to spread over every worker.
+linearization and design; an NEDC run 0.4-1.5 s), a killed worker loses at most one task,
+and the last tasks of a sweep are short enough to spread over every worker.
 
 What is written
 ---------------

@@ -357,8 +357,9 @@ def spec_from_dict(doc: Any, spec_dir: Path, base: Optional[Scenario] = None,
     sample_names, points = _sample("sample", doc.get("sample"))
     for name in sample_names:
         if name in base_raw or name in axes_raw:
-            raise SpecError(f"sample.params.{name}: also in {'base' if name in base_raw else 'axes'}; "
-                            f"accepted in one of base, axes and sample")
+            other = "base" if name in base_raw else "axes"
+            raise SpecError(f"sample.params.{name}: also in {other}; accepted in one of base, "
+                            f"axes and sample")
     n_runs = math.prod(len(v) for _, v in axes) * max(1, len(points))
     if n_runs > MAX_RUNS:
         raise SpecError(f"axes: {n_runs} runs; accepted at most {MAX_RUNS}")
