@@ -15,7 +15,7 @@ from enum import IntEnum
 
 import numpy as np
 
-from ibev_msgs_py.jit import jit
+from ibev_msgs_py.jit import dot, jit
 
 
 class Lqi(IntEnum):
@@ -78,13 +78,38 @@ def new_state(integrator: float = 0.0) -> np.ndarray:
     return st
 
 
-@jit
-def dot(a, b):
-    """``sum a[i] b[i]`` in index order (the one summation order of every law)."""
-    s = 0.0
-    for i in range(a.size):
-        s += a[i] * b[i]
-    return s
+class LawState:
+    """What a controller class shows of its kernel's state vector ``st`` (:class:`Law`)."""
+
+    st: np.ndarray
+
+    def reset(self, integrator: float = 0.0) -> None:
+        """Set the integrator (default 0), clear the flags, re-arm a bumpless start."""
+        self.st[:] = new_state(float(integrator))
+
+    @property
+    def integrator(self) -> float:
+        """Integrator state x_i (output unit * s)."""
+        return float(self.st[Law.XI])
+
+    @integrator.setter
+    def integrator(self, value: float) -> None:
+        self.st[Law.XI] = float(value)
+
+    @property
+    def started(self) -> bool:
+        """True once the first step ran (a bumpless start is spent)."""
+        return bool(self.st[Law.STARTED])
+
+    @property
+    def saturated(self) -> bool:
+        """True if the last command was clipped."""
+        return bool(self.st[Law.SAT])
+
+    @property
+    def u_unsat(self) -> float:
+        """The last unsaturated command."""
+        return float(self.st[Law.V])
 
 
 @jit

@@ -691,7 +691,7 @@ def design_lqi(lin: Any, q_diag: Optional[Sequence[float]] = None, r: Optional[f
         notes=tuple(notes) + dm.notes, weights=rule, scales=tuple(scale_info))
 
 
-class LqiController:
+class LqiController(kernels.LawState):
     """Discrete LQI law with saturation, conditional-integration anti-windup, bumpless start.
 
     Per call of :meth:`step` (``x_hat`` shape (n,), reference ``r`` in output units), the
@@ -795,34 +795,6 @@ class LqiController:
         self.x_op = np.ascontiguousarray(self.x_op)
         self.st = kernels.new_state()
         self.reset()
-
-    def reset(self, integrator: float = 0.0) -> None:
-        """Zero the integrator (or set it) and re-arm the bumpless start."""
-        self.st[:] = kernels.new_state(float(integrator))
-
-    @property
-    def integrator(self) -> float:
-        """Integrator state x_i (output unit * s)."""
-        return float(self.st[kernels.Law.XI])
-
-    @integrator.setter
-    def integrator(self, value: float) -> None:
-        self.st[kernels.Law.XI] = float(value)
-
-    @property
-    def started(self) -> bool:
-        """True once the first step ran (the bumpless start is spent)."""
-        return bool(self.st[kernels.Law.STARTED])
-
-    @property
-    def saturated(self) -> bool:
-        """True if the last command was clipped."""
-        return bool(self.st[kernels.Law.SAT])
-
-    @property
-    def u_unsat(self) -> float:
-        """The last unsaturated command."""
-        return float(self.st[kernels.Law.V])
 
     def reference_from_speed(self, speed_mps: float) -> float:
         """Output-unit reference (omega_m rad/s) for a vehicle speed (speed mode only)."""

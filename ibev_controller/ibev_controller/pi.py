@@ -35,7 +35,7 @@ class PiGains:
                 raise ValueError(f"{name}: {v}, accepted finite")
 
 
-class PiController:
+class PiController(kernels.LawState):
     """Discrete PI law, per :meth:`step` call in this order::
 
         y = float(np.dot(C, x)) if x is a state vector (C given) else float(x)
@@ -114,23 +114,6 @@ class PiController:
     def from_gains(cls, gains: PiGains, dt_s: float, u_min: float = -1.0, u_max: float = 1.0,
                    C: Optional[np.ndarray] = None, **kwargs) -> "PiController":
         return cls(gains.kp, gains.ki, dt_s, u_min, u_max, C, **kwargs)
-
-    def reset(self, integrator: float = 0.0) -> None:
-        """Set the integrator (default 0) and clear the saturation flag."""
-        self.st[:] = kernels.new_state(float(integrator))
-
-    @property
-    def integrator(self) -> float:
-        return float(self.st[kernels.Law.XI])
-
-    @integrator.setter
-    def integrator(self, value: float) -> None:
-        self.st[kernels.Law.XI] = float(value)
-
-    @property
-    def saturated(self) -> bool:
-        """True if the last command was clipped."""
-        return bool(self.st[kernels.Law.SAT])
 
     def step(self, x_hat_or_y, r: float) -> float:
         """One control period; returns the duty."""

@@ -16,7 +16,7 @@ from enum import IntEnum
 
 import numpy as np
 
-from ibev_msgs_py.jit import jit
+from ibev_msgs_py.jit import dot as _dot, jit
 
 
 class Reduced(IntEnum):
@@ -28,14 +28,6 @@ class Reduced(IntEnum):
 
 
 N_REDUCED = len(Reduced)
-
-
-@jit
-def _dot(a, b):
-    s = 0.0
-    for i in range(a.size):
-        s += a[i] * b[i]
-    return s
 
 
 @jit

@@ -27,3 +27,13 @@ except ImportError:  # pragma: no cover - exercised by the fallback test in a su
     def jit(fn):
         """numba is not there: ``fn`` runs as plain Python."""
         return fn
+
+
+@jit
+def dot(a, b):
+    """``sum a[i] b[i]`` in index order: the one summation order of every kernel, so that
+    all engines compute a product bit for bit alike."""
+    s = 0.0
+    for i in range(a.size):
+        s += a[i] * b[i]
+    return s
