@@ -10,10 +10,14 @@
   that interrupt ``run_cycle.sh`` with SIGINT test what a user's Ctrl-C does.
 * When a test fails, the exit status and log tail of every child it started through
   :mod:`ibev_msgs_py.procs` is added to its report.
+* Temporary files of this run and of everything it starts go below pytest's own base
+  directory (``TMPDIR``), which pytest rotates: a child killed on purpose (the survivor
+  tests SIGKILL benchmarks) cannot leave its temporary directory in the machine's /tmp.
 """
 
 import os
 import signal
+import tempfile
 import time
 import uuid
 
@@ -42,6 +46,14 @@ def pytest_configure(config):
     _session_domain.append(lock)
     os.environ["ROS_DOMAIN_ID"] = str(domain)
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+
+
+@pytest.hookimpl(specname="pytest_configure", trylast=True)  # after the tmp_path plugin
+def _temporary_files_below_basetemp(config):
+    tmp = config._tmp_path_factory.getbasetemp() / "tmp"
+    tmp.mkdir(exist_ok=True)
+    os.environ["TMPDIR"] = str(tmp)
+    tempfile.tempdir = str(tmp)
 
 
 def _survivors():
