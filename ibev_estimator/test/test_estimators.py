@@ -282,3 +282,17 @@ def test_noise_rule_reads_r_ww_in_normalised_coordinates():
                        noise_rule="paper_raw")
     np.testing.assert_allclose(a.gain, b.gain, rtol=1e-12)
     assert a.noise_rule == "normalised" and a.r_ww_given == 0.2
+
+
+def test_importing_the_estimators_does_not_load_scipy_signal():
+    """Start-up: scipy.signal (about 1.5 s) is loaded only by the observers that place
+    poles, when they are built."""
+    import subprocess
+    import sys
+    code = ("import sys, ibev_estimator; print('scipy.signal' in sys.modules); "
+            "from ibev_plant.linearize import linearize; "
+            "ibev_estimator.make_estimator('luenberger5', linearize('IMK-1'), 0.01); "
+            "print('scipy.signal' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=300, check=True).stdout.split()
+    assert out == ["False", "True"]
