@@ -58,8 +58,8 @@ def place_observer(A: np.ndarray, c_row: np.ndarray, poles: np.ndarray):
                          f"(observable part; unobservable modes {lams} stay)")
     Ao = Vo.T @ A @ Vo
     co = c_row @ Vo
-    import scipy.signal  # about 1.5 s to import: only the observers that place poles pay it
-    res = scipy.signal.place_poles(Ao.T, co.reshape(-1, 1), poles)
+    from scipy.signal import place_poles  # about 1.5 s to import: only observers pay it
+    res = place_poles(Ao.T, co.reshape(-1, 1), poles)
     return Vo @ np.asarray(res.gain_matrix).reshape(-1), lams
 
 
