@@ -51,7 +51,8 @@ CHUNK = 20000
 EST_NONE, EST_LINEAR, EST_REDUCED, EST_MEASURED_CURRENT = 0, 1, 2, 3
 CTL_LQI, CTL_PI, CTL_LQI_FF = 0, 1, 2
 #: Indices into the statistics vector ``st``.
-ST_SQERR, ST_MAXERR, ST_SATSTEPS = 0, 1, 2
+ST_SQERR, ST_MAXERR, ST_SATSTEPS, ST_CURLIM, ST_REGENLIM = 0, 1, 2, 3, 4
+N_ST = 5
 #: Indices into the run-constants vector ``rc``.
 RC_DT, RC_S2O, RC_NOISE_SD, RC_KC = range(4)
 N_RC = 4
@@ -149,6 +150,11 @@ def _chunk(k0, k1, model_id, torque_out, p, n_sub, x, work, sig, up,
             st[ST_MAXERR] = err
         if sat:
             st[ST_SATSTEPS] += 1.0
+        side = K.limiter_side(up[0], sig)   # how the drive limited the previous command
+        if side > 0:
+            st[ST_CURLIM] += 1.0
+        elif side < 0:
+            st[ST_REGENLIM] += 1.0
         if want_trace:
             row = k - k0
             trace[row, 0] = k * dt
@@ -276,7 +282,7 @@ def run_setup(setup: Setup, trace_path=None,
     args = [a[k] for k in _ORDER]
     n = setup.n_steps
     cols = trace_columns(setup)
-    st = np.zeros(3)
+    st = np.zeros(N_ST)
     writer = TraceWriter(trace_path, cols) if trace_path else None
     trace = np.empty((min(CHUNK, n), len(cols)) if writer else (1, 1))
     x = a["x"]
@@ -308,7 +314,9 @@ def run_setup(setup: Setup, trace_path=None,
     if setup.plant.model.battery == "none":
         energy["J4"] = math.nan
     stats = RunStats(steps=n, sq_err_kmh2=float(st[ST_SQERR]), max_err_kmh=float(st[ST_MAXERR]),
-                     saturated_steps=int(st[ST_SATSTEPS]), distance_m=energy["distance_m"],
+                     saturated_steps=int(st[ST_SATSTEPS]),
+                     current_limited_steps=int(st[ST_CURLIM]),
+                     regen_limited_steps=int(st[ST_REGENLIM]), distance_m=energy["distance_m"],
                      soc_start=soc_start, soc_end=float(a["sig"][K.Sig.SOC]))
     return energy, stats, x
 
@@ -354,7 +362,7 @@ def load_compiled() -> None:
     from ibev_energy.runner import build
     setup = build(Scenario(model="IMK-1", cycle="flat", estimator="none"))
     a = _arrays(setup)
-    _chunk(0, 0, *[a[k] for k in _ORDER], np.zeros(3), np.empty((1, 1)), False)
+    _chunk(0, 0, *[a[k] for k in _ORDER], np.zeros(N_ST), np.empty((1, 1)), False)
     _LOADED = True
 
 

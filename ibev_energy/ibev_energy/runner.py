@@ -34,6 +34,9 @@ After the loop the plant stands at ``t_n = n_steps * dt_s`` and its bookkeeping 
 quadrature states. Report statistics use the step samples: speed error
 ``ref.speed_mps(k) - m_k.speed_mps`` (true speed, not the noisy y) for ``speed_rmse_kmh``
 and ``speed_max_err_kmh``; ``saturated_s = dt_s * #(steps with a saturated command)``;
+``current_limited_s`` / ``regen_limited_s = dt_s * #(samples in which the drive's motoring /
+regeneration current limit had changed the previous command's voltage)``
+(``ibev_plant.kernels.limiter_side``);
 ``soc_start`` from m_0, ``soc_end`` from one more ``plant.measure()`` at t_n.
 
 Design model and plant
@@ -87,7 +90,8 @@ REPORT_KEYS = (
     "rate_hz", "engine", "duration_s", "distance_km", "J1", "J2", "J3", "J4", "E1_V2s",
     "E2_Wh", "E3_Wh", "E4_Wh", "E4_traction_Wh", "E4_regen_Wh", "friction_brake_Wh",
     "Wh_per_km", "soc_start", "soc_end", "soc_change", "speed_rmse_kmh",
-    "speed_max_err_kmh", "saturated_s", "steps", "wall_s",
+    "speed_max_err_kmh", "saturated_s", "current_limited_s", "regen_limited_s", "steps",
+    "wall_s",
 ) + provenance.KEYS
 # wall_s: seconds of build (linearization, design, filter, reference) + the loop; the
 # imports and, for the fast engine, loading the compiled loop are done before the clock.
@@ -384,6 +388,8 @@ class RunStats:
     sq_err_kmh2: float = 0.0
     max_err_kmh: float = 0.0
     saturated_steps: int = 0
+    current_limited_steps: int = 0
+    regen_limited_steps: int = 0
     distance_m: float = 0.0
     soc_start: float = float("nan")
     soc_end: float = float("nan")
@@ -419,6 +425,8 @@ def make_report(setup: Setup, energy: Dict[str, float], stats: RunStats, wall_s:
         "speed_rmse_kmh": math.sqrt(stats.sq_err_kmh2 / n),
         "speed_max_err_kmh": stats.max_err_kmh,
         "saturated_s": stats.saturated_steps * setup.dt_s,
+        "current_limited_s": stats.current_limited_steps * setup.dt_s,
+        "regen_limited_s": stats.regen_limited_steps * setup.dt_s,
         "steps": int(stats.steps), "wall_s": float(wall_s),
     })
     rep.update(provenance.report_fields(resolved_parameters(setup)))
@@ -479,6 +487,7 @@ def applied_duty(v_m_v: float, v_b_v: float, k_c: float) -> float:
 
 def _reference_loop(setup: Setup, trace_path, progress) -> RunStats:
     from ibev_energy.trace import TraceWriter
+    from ibev_plant.kernels import limiter_side
 
     plant, est, ctl, ref = setup.plant, setup.estimator, setup.controller, setup.reference
     dt_s, n = setup.dt_s, setup.n_steps
@@ -517,6 +526,11 @@ def _reference_loop(setup: Setup, trace_path, progress) -> RunStats:
                 stats.max_err_kmh = err_kmh
             if ctl.saturated:
                 stats.saturated_steps += 1
+            side = limiter_side(m.u_c, plant.signals())
+            if side > 0:
+                stats.current_limited_steps += 1
+            elif side < 0:
+                stats.regen_limited_steps += 1
             if writer is not None:
                 writer.write_row([k * dt_s, v_ref, m.speed_mps, m.y, r_k, u,
                                   1.0 if ctl.saturated else 0.0, m.v_b_v, m.i_b_a,

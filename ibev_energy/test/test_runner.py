@@ -200,3 +200,28 @@ def test_fast_run_memory_does_not_grow_with_the_run_length():
         assert res.report["engine"] == "fast"
         assert res.report["steps"] == round(1611 * rate_hz)
     assert peaks[1000.0] < 1.5 * peaks[100.0], peaks
+
+
+def test_report_splits_time_at_the_current_limit_from_duty_clipping():
+    """The flat test is current-limited for most of its 15 s while the duty is not clipped:
+    the report says so (it used to say only saturated_s = 0)."""
+    rep = run_scenario(Scenario(model="IMK-1", cycle="flat", controller="lqi_ff",
+                                estimator="kalman_im"), engine="fast").report
+    assert rep["current_limited_s"] > 10.0 and rep["saturated_s"] < 0.1
+    cruise = run_scenario(Scenario(model="IMK-1", cycle="nedc", controller="lqi_ff",
+                                   estimator="kalman_im"), engine="fast").report
+    # NEDC asks for little power; its stops ask for more braking than regeneration gives
+    assert cruise["current_limited_s"] < 0.05 * cruise["duration_s"]
+    assert cruise["regen_limited_s"] > 10.0
+
+
+def test_the_limiter_side_is_where_the_applied_voltage_left_the_command():
+    from ibev_plant import kernels as K
+    sig = np.zeros(K.NSIG)
+    sig[K.Sig.V_CMD], sig[K.Sig.V_M] = 30.0, 30.0
+    assert K.limiter_side(0.5, sig) == 0
+    sig[K.Sig.V_M] = 12.0
+    assert K.limiter_side(0.5, sig) == 1
+    sig[K.Sig.V_M] = 40.0
+    assert K.limiter_side(-0.2, sig) == -1
+    assert K.limiter_side(0.0, sig) == 0  # drive off: the current decays, no limit

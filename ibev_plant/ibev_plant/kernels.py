@@ -447,6 +447,20 @@ def signals(model_id, x, u_c, grade_frac, p, out):
 
 
 @_jit
+def limiter_side(u_c, sig):
+    """Which current limit of the drive changed the commanded voltage in ``signals``:
+    1 the motoring limit (applied ``V_M`` below ``V_CMD``), -1 the regeneration / charge
+    limit (above it; the friction brake takes the rest), 0 none or the drive off."""
+    if u_c == 0.0:
+        return 0
+    v_cmd = sig[Sig.V_CMD]
+    d = v_cmd - sig[Sig.V_M]
+    if abs(d) <= 1e-6 * max(1.0, abs(v_cmd)):
+        return 0
+    return 1 if d > 0.0 else -1
+
+
+@_jit
 def stored_energy(model_id, x, p, out):
     """Stored energies [kinetic, springs, inductor, capacitors] in J into ``out`` (4,)."""
     om = x[S.OMEGA_M]
