@@ -42,8 +42,8 @@ from ibev_controller import kernels as CK
 from ibev_estimator import kernels as EK
 from ibev_plant import kernels as K
 
-from ibev_energy.runner import (RunResult, RunStats, Scenario, Setup, build, make_report,
-                                trace_columns)
+from ibev_energy.scenario import (RunResult, RunStats, Scenario, Setup, build, make_report,
+                                  trace_columns)
 
 #: Steps per compiled chunk (progress / trace granularity).
 CHUNK = 20000
@@ -328,7 +328,8 @@ def run_fast(scenario: Scenario, trace_path=None,
     Falls back to the reference engine (report field ``engine`` says which ran) when
     numba is missing or :func:`supports` says the fast loop cannot replay the setup exactly.
     """
-    from ibev_energy.runner import _reference_loop, import_cores
+    from ibev_energy.reference_engine import reference_loop
+    from ibev_energy.scenario import import_cores
 
     import_cores()
     load_compiled()
@@ -336,7 +337,7 @@ def run_fast(scenario: Scenario, trace_path=None,
     setup = build(scenario)
     # without numba the fused loop is plain Python, slower than the reference loop
     if not K.HAVE_NUMBA or supports(setup) is not None:
-        stats = _reference_loop(setup, trace_path, progress)
+        stats = reference_loop(setup, trace_path, progress)
         energy = dict(setup.plant.energy)
         stats.distance_m = energy["distance_m"]
         engine = "reference"
@@ -359,7 +360,6 @@ def load_compiled() -> None:
     global _LOADED
     if _LOADED or not K.HAVE_NUMBA:
         return
-    from ibev_energy.runner import build
     setup = build(Scenario(model="IMK-1", cycle="flat", estimator="none"))
     a = _arrays(setup)
     _chunk(0, 0, *[a[k] for k in _ORDER], np.zeros(N_ST), np.empty((1, 1)), False)

@@ -730,5 +730,5 @@ def lossless_fields(rep: Dict[str, Any]) -> Dict[str, Any]:
 
 def report_keys() -> Tuple[str, ...]:
     """Keys of the ``ibev-sim --json`` report in its order (the report of both engines)."""
-    from ibev_energy.runner import REPORT_KEYS  # lazy: the runner pulls in the cores
+    from ibev_energy.scenario import REPORT_KEYS  # lazy: it pulls in the cores
     return tuple(REPORT_KEYS)

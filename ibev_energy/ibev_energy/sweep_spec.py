@@ -45,8 +45,8 @@ from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple
 import numpy as np
 
 from ibev_energy import overrides as ov
-from ibev_energy.runner import (CONTROLLERS, DESIGNS, ESTIMATORS, MODELS, Scenario,
-                                vehicle_params)
+from ibev_energy.scenario import (CONTROLLERS, DESIGNS, ESTIMATORS, MODELS, Scenario,
+                                  vehicle_params)
 from ibev_msgs_py import catalogue
 
 TOP_KEYS = ("base", "axes", "sample")
@@ -408,7 +408,7 @@ def _check_params(scenarios: Sequence[Scenario], names: Sequence[str], fixed, ax
                   sample_names) -> None:
     """Every parameter name accepted on every vehicle it is applied to, then every run's
     vehicle resolved (ranges and cross-field checks), before anything runs."""
-    from ibev_energy.runner import _default_set  # the sets a run without a file uses
+    from ibev_energy.scenario import _default_set  # the sets a run without a file uses
     bases: Dict[Tuple[Optional[str], str], Any] = {}
     for sc in scenarios:
         dm, pl = sc.resolved()

@@ -1,0 +1,100 @@
+"""The reference engine: the offline closed loop as a plain Python loop over the objects of
+:func:`ibev_energy.scenario.build` (the definition the fused loop and the ROS runtime follow).
+
+Time and step order
+-------------------
+``dt_ns = ibev_msgs_py.contract.dt_ns_from_rate(rate_hz)``, ``dt_s = dt_ns * 1e-9``; step k
+has ``t_k = k * dt_s`` for k = 0 .. n_steps-1 (``Reference.n_steps``). In every step::
+
+    m_k   = plant.measure()                       # sample at t_k (noisy y if noise is on;
+                                                  #   one rng.standard_normal() per call)
+    u_a   = V_m / (K_c V_b) of m_k (k > 0)        # the duty the drive applied over
+                                                  #   [t_{k-1}, t_k]
+    est.predict(u_a); est.update((y_k, i_m,k))    # estimators that predict with the applied
+                                                  #   duty and measure the current (kalman_im)
+    est.update(m_k.y)                             # the others ("none": skipped)
+    x_hat = est.x                                 # ("none": plant.state_as(design labels))
+    r_k   = speed_to_output * ref.speed_mps(k)    # output units (omega_m, rad/s)
+    u_k   = ctl.step(x_hat, r_k[, u_a])           # duty, held over [t_k, t_{k+1}); lqi_ff
+                                                  #   also takes the applied duty
+    est.predict(u_k, dt_s)                        # the others ("none": skipped)
+    plant.step(u_k, grade_frac=ref.grade_frac(k)) # integrates t_k -> t_{k+1}
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from ibev_energy.scenario import RunStats, Setup, trace_columns
+
+
+def applied_duty(v_m_v: float, v_b_v: float, k_c: float) -> float:
+    """The duty the drive applied, ``V_m / (K_c V_b)`` (18), from a sample of ``plant/motor``
+    (NaN without a battery voltage)."""
+    return v_m_v / (k_c * v_b_v) if v_b_v > 0.0 else math.nan
+
+
+def reference_loop(setup: Setup, trace_path, progress) -> RunStats:
+    """Run ``setup`` step by step (module docstring); returns the statistics."""
+    from ibev_energy.trace import TraceWriter
+    from ibev_plant.kernels import limiter_side
+
+    plant, est, ctl, ref = setup.plant, setup.estimator, setup.controller, setup.reference
+    dt_s, n = setup.dt_s, setup.n_steps
+    labels = list(setup.lin.state_names)
+    s2o = setup.speed_to_output
+    stats = RunStats()
+    writer = TraceWriter(trace_path, trace_columns(setup)) if trace_path else None
+    every = max(1, n // 100)
+    k_c = setup.params_plant.motor.k_c
+    applied = est is not None and getattr(est, "applied_input", False)
+    tracking = getattr(ctl, "tracks_applied_duty", False)
+    try:
+        for k in range(n):
+            m = plant.measure()
+            if k == 0:
+                stats.soc_start = float(m.soc_frac)
+            u_a = applied_duty(m.v_m_v, m.v_b_v, k_c) if k > 0 else math.nan
+            if applied:
+                if k > 0:
+                    est.predict(u_a, dt_s)
+                est.update((m.y, m.i_m_a))
+                x_hat = est.x
+            elif est is not None:
+                est.update(m.y)
+                x_hat = est.x
+            else:
+                x_hat = np.asarray(plant.state_as(labels), dtype=float)
+            v_ref = ref.speed_mps(k)
+            r_k = s2o * v_ref
+            u = ctl.step(x_hat, r_k, u_a) if tracking else ctl.step(x_hat, r_k)
+            if est is not None and not applied:
+                est.predict(u, dt_s)
+            err_kmh = abs(v_ref - m.speed_mps) * 3.6
+            stats.sq_err_kmh2 += err_kmh * err_kmh
+            if err_kmh > stats.max_err_kmh:
+                stats.max_err_kmh = err_kmh
+            if ctl.saturated:
+                stats.saturated_steps += 1
+            side = limiter_side(m.u_c, plant.signals())
+            if side > 0:
+                stats.current_limited_steps += 1
+            elif side < 0:
+                stats.regen_limited_steps += 1
+            if writer is not None:
+                writer.write_row([k * dt_s, v_ref, m.speed_mps, m.y, r_k, u,
+                                  1.0 if ctl.saturated else 0.0, m.v_b_v, m.i_b_a,
+                                  m.soc_frac, m.i_m_a, u_a, *np.asarray(x_hat, dtype=float)])
+            plant.step(u, grade_frac=ref.grade_frac(k))
+            if progress is not None and (k + 1) % every == 0:
+                progress(k + 1, n)
+        stats.steps = n
+        stats.soc_end = float(plant.measure().soc_frac)
+        if progress is not None:
+            progress(n, n)
+    finally:
+        if writer is not None:
+            writer.close()
+    return stats
