@@ -116,7 +116,7 @@ class StationaryKalman(OutputInjectionEstimator):
 R_II_DEFAULT = 49.0
 
 
-class MeasuredCurrentKalman(Estimator):
+class MeasuredCurrentKalman(OutputInjectionEstimator):
     """Stationary Kalman filter on two measurements: the paper's output ``y`` and the motor
     current the drive measures, predicting with the duty the drive *applied*.
 
@@ -176,11 +176,7 @@ class MeasuredCurrentKalman(Estimator):
         self._innov = np.zeros(2)
         self._post = False
 
-    def predict(self, u: float, dt_s: Optional[float] = None) -> None:
-        """Propagate with the duty the drive applied over the period."""
-        Ad, Bd, cd = self.discrete(self.dt_s if dt_s is None else dt_s)
-        kernels.linear_predict(self._x, Ad, Bd, cd, float(u), self._work)
-        self._post = False
+    # predict (with the applied duty the engines hand it) and variances: the base class's
 
     def update(self, y) -> None:
         """Correct with ``(y, i_m)``; a scalar ``y`` alone, or None, does not correct."""
@@ -192,10 +188,6 @@ class MeasuredCurrentKalman(Estimator):
         self._y2[:] = arr
         kernels.linear_update_multi(self._x, self.L2, self.C2, self._y2, self._innov)
         self._post = True
-
-    @property
-    def variances(self) -> np.ndarray:
-        return np.diag(self.P_post if self._post else self.P_prior).copy()
 
     @property
     def gain(self) -> np.ndarray:
