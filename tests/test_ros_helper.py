@@ -108,6 +108,18 @@ def test_parameter_error_exits_2_with_the_message(ros_env):
     assert "time_mode: 'fast' is not accepted; accepted: sim, realtime" in res.stderr
 
 
+@pytest.mark.parametrize("node", ["plant", "estimator", "energy_monitor"])
+def test_use_sim_time_is_refused_at_start_not_a_silent_hang(ros_env, node, tmp_path):
+    """With ROS time and nobody publishing /clock, every ROS timer would stand still; the
+    nodes refuse it at once (exit 2, the parameter named)."""
+    t0 = time.monotonic()
+    res = procs.run([BIN / node, "--ros-args", "-p", "use_sim_time:=true",
+                     "-p", f"run_dir:={tmp_path}"], 300.0, env=ros_env())
+    assert res.returncode == 2, res.describe()
+    assert "use_sim_time: true is not accepted; accepted: false" in res.stderr
+    assert time.monotonic() - t0 < 120.0  # a process start on a busy machine, not a timeout
+
+
 def test_light_subscription_reads_bytes_and_falls_back_to_rclpy():
     """``IbevNode.sub(..., light=True)``: the callback gets a light message read from the
     bytes (values equal to rclpy's), and rclpy's own message for bytes the reader declines."""

@@ -276,6 +276,12 @@ class IbevNode(Node):
     def __init__(self, node_name: str, params_cls: Optional[type] = None,
                  params: Any = None, **node_kwargs):
         super().__init__(node_name, **node_kwargs)
+        if self.get_parameter("use_sim_time").value:
+            # ROS time would stall every timer until someone publishes /clock: refuse it
+            super().destroy_node()
+            raise ConfigError(f"node {node_name}: use_sim_time: true is not accepted; accepted: "
+                              "false (the ibev nodes keep their own time: in sim mode the "
+                              "plant's steps on clock, in realtime mode the steady clock)")
         self.done = Future()
         self.failure: Optional[str] = None
         if params is not None:
@@ -419,7 +425,10 @@ class IbevNode(Node):
                 self.destroy_timer(timer)
                 raise NodeFailed(f"not ready after {timeout_s} s: waiting for {'; '.join(unmet)}")
 
-        timer = self.create_timer(period_s, self.guard(poll))
+        from rclpy.clock import Clock, ClockType
+        # the steady clock: readiness must time out whatever the node's clock does
+        timer = self.create_timer(period_s, self.guard(poll),
+                                  clock=Clock(clock_type=ClockType.STEADY_TIME))
         self._ready_timer = timer
 
     # -- end -----------------------------------------------------------------------
