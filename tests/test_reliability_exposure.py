@@ -179,12 +179,14 @@ def test_monitor_names_cannot_leave_the_run_directory(tmp_path, field, value):
         MonitorNodeParams(run_dir=str(tmp_path), **{field: value})
 
 
-def test_monitor_accepts_plain_names_and_needs_an_existing_run_dir(tmp_path):
+def test_monitor_accepts_plain_names_and_a_run_dir_it_may_create(tmp_path):
     from ibev_energy.monitor_node import MonitorNodeParams
     p = MonitorNodeParams(run_dir=str(tmp_path), bag_name="bag2", report_name="r.json")
     assert (p.bag_name, p.report_name) == ("bag2", "r.json")
-    with pytest.raises(ValueError, match="run_dir: .* is not an existing directory"):
-        MonitorNodeParams(run_dir=str(tmp_path / "missing"))
+    MonitorNodeParams(run_dir=str(tmp_path / "runs" / "car"))   # the node creates it
+    (tmp_path / "file").write_text("x")
+    with pytest.raises(ValueError, match="run_dir: .* exists and is not a directory"):
+        MonitorNodeParams(run_dir=str(tmp_path / "file"))
     with pytest.raises(ValueError, match="run_dir: '' is not accepted"):
         MonitorNodeParams(run_dir="")
 

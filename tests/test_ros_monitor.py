@@ -185,10 +185,17 @@ def test_stop_before_end_writes_incomplete_report(tmp_path, ros_domain):
     assert counts["/control/command"] == rep["steps"]
 
 
+def test_a_missing_run_directory_is_created(tmp_path, ros_domain):
+    run = tmp_path / "runs" / "car"
+    h = Harness(ros_domain, run)
+    h.close()
+    assert (run / "bag" / "metadata.yaml").exists() and (run / "report.json").exists()
+
+
 @pytest.mark.parametrize("kwargs,match", [
     (dict(bag_name="../escape"), "bag_name"),
     (dict(report_name="/tmp/x.json"), "report_name"),
-    (dict(run_dir="/nonexistent/run"), "run_dir"),
+    (dict(run_dir="/proc/version"), "run_dir: '/proc/version' exists and is not a directory"),
     (dict(run_dir=""), "run_dir"),
     (dict(rate_hz=0.0), "rate_hz"),
 ])

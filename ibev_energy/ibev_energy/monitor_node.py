@@ -106,8 +106,8 @@ def _plain_name(field: str, value: str) -> None:
 class MonitorNodeParams:
     """Parameters of the energy monitor node."""
 
-    run_dir: str = param("", "run directory (must exist): the only place this node writes",
-                         read_only=True)
+    run_dir: str = param("", "run directory, created if missing: the only place this node "
+                         "writes", read_only=True)
     bag_name: str = param("bag", "bag directory name inside run_dir (must not exist)",
                           read_only=True)
     report_name: str = param("report.json", "report file name inside run_dir", read_only=True)
@@ -161,8 +161,9 @@ class MonitorNodeParams:
         validate_fields(self)
         if not self.run_dir:
             raise ValueError("run_dir: '' is not accepted; accepted: an existing directory")
-        if not Path(self.run_dir).is_dir():
-            raise ValueError(f"run_dir: {self.run_dir!r} is not an existing directory")
+        if Path(self.run_dir).exists() and not Path(self.run_dir).is_dir():
+            raise ValueError(f"run_dir: {self.run_dir!r} exists and is not a directory; "
+                             "accepted: a directory, or a path to create one at")
         _plain_name("bag_name", self.bag_name)
         _plain_name("report_name", self.report_name)
         _plain_name("progress_name", self.progress_name)
@@ -209,6 +210,10 @@ class EnergyMonitor(IbevNode):
         super().__init__("energy_monitor", MonitorNodeParams, params=params, **node_kwargs)
         p: MonitorNodeParams = self.params
         self.run_dir = Path(p.run_dir).resolve()
+        try:
+            self.run_dir.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise ValueError(f"run_dir: {p.run_dir!r} cannot be created ({exc})") from None
         self.bag_path = self.run_dir / p.bag_name
         self.report_path = self.run_dir / p.report_name
         self.progress_path = self.run_dir / p.progress_name
