@@ -116,8 +116,8 @@ def _chunk(k0, k1, model_id, torque_out, p, n_sub, x, work, sig, up,
         speed = sig[K.Sig.SPEED]
         # the duty the drive applied over [t_{k-1}, t_k] (18), from the sample of step k
         u_a = math.nan
-        if k > 0 and sig[K.Sig.V_B] > 0.0:
-            u_a = sig[K.Sig.V_M] / (rc[RC_KC] * sig[K.Sig.V_B])
+        if k > 0:
+            u_a = K.applied_duty(sig[K.Sig.V_M], sig[K.Sig.V_B], rc[RC_KC])
         # ---- estimator update(y_k) ----
         if est_kind == EST_MEASURED_CURRENT:
             if k > 0:

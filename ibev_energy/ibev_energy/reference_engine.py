@@ -28,12 +28,7 @@ import math
 import numpy as np
 
 from ibev_energy.scenario import RunStats, Setup, trace_columns
-
-
-def applied_duty(v_m_v: float, v_b_v: float, k_c: float) -> float:
-    """The duty the drive applied, ``V_m / (K_c V_b)`` (18), from a sample of ``plant/motor``
-    (NaN without a battery voltage)."""
-    return v_m_v / (k_c * v_b_v) if v_b_v > 0.0 else math.nan
+from ibev_plant.kernels import applied_duty
 
 
 def reference_loop(setup: Setup, trace_path, progress) -> RunStats:

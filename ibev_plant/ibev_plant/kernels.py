@@ -447,6 +447,15 @@ def signals(model_id, x, u_c, grade_frac, p, out):
 
 
 @_jit
+def applied_duty(v_m_v, v_b_v, k_c):
+    """The duty the drive applied, ``V_m / (K_c V_b)`` (18), from the applied motor voltage and
+    the battery voltage of a sample (NaN without a battery voltage)."""
+    if v_b_v > 0.0:
+        return v_m_v / (k_c * v_b_v)
+    return math.nan
+
+
+@_jit
 def limiter_side(u_c, sig):
     """Which current limit of the drive changed the commanded voltage in ``signals``:
     1 the motoring limit (applied ``V_M`` below ``V_CMD``), -1 the regeneration / charge
