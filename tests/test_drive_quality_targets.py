@@ -93,16 +93,7 @@ def _only_full_load_excursions(model, cycle, law):
             (q["band_control_s"], q["band_full_load_s"], rmse_free))
 
 
-KNOT_DIP = pytest.mark.xfail(strict=True, reason=(
-    "target not met: where the trace's ramp ends while the drive is power-limited (NEDC "
-    "1065 s, 100 km/h), lqi_ff's ramp feedforward drops out and its reference governor "
-    "limits on i_max only, not on the power limit in force, so the command dips for about "
-    "40 ms and the motor current falls to 88 % of the limit; by the one full-load rule "
-    "(ibev_plant.kernels.at_full_load) that makes the excursion the controller's"))
-
-
 @pytest.mark.slow
-@KNOT_DIP
 @pytest.mark.parametrize("model", ["IMK-1", "IMK-3"])
 def test_nedc_only_full_load_excursions(model):
     ok, why = _only_full_load_excursions(model, "nedc", DEFAULT)
@@ -118,7 +109,6 @@ def test_nedc_paper_law_leaves_the_band_under_control():
 
 
 @pytest.mark.slow
-@KNOT_DIP
 @pytest.mark.parametrize("model", ["IMK-1", "IMK-3"])
 def test_wltc3b_only_full_load_excursions(model):
     ok, why = _only_full_load_excursions(model, "wltc3b", DEFAULT)

@@ -43,6 +43,8 @@ class LqiFf(IntEnum):
     Y_STAND = 14    # |output| below which a vehicle with zero reference stands
     P_OVER_KE = 15  # the drive's shaft-power limit over k_e, A*rad/s (inf: none); above
                     # base speed the feedforward current is limited to it over omega_m
+    LEAD = 16       # while the drive limits, the governed reference leads the output by at
+                    # most this (output units; inf: no bound)
 
 
 class Pi(IntEnum):
@@ -161,9 +163,19 @@ def lqi_ff_step(xh, r, u_a, Kx, C, x_op, Nx, x1, i_index, prm, st):
 
     Reference governor: the law follows ``r_g``, which moves to the reference ``r`` each step
     unless that needs more motoring current than the drive has (its current limit, and above
-    base speed its power limit over the motor speed ``C x_hat``); then it rises at the rate
-    the feedforward current ``x_op + N_x dr + x_1 rdot`` (at ``i_index``) reaches the limit
-    with. ``r_g`` and its rate give the state and duty the linear model needs to follow them,
+    base speed its power limit over the motor speed ``y = C x_hat``); then it rises at the
+    rate ``rdot_max`` the feedforward current ``x_op + N_x dr + x_1 rdot`` (at ``i_index``)
+    reaches the limit with. While that bound holds or the drive limits the last command (it
+    applied less than asked while motoring), ``r_g`` also rises no further than ``lead``
+    above the output, ``r_g <= max(r_g,prev, y + lead)``. It never falls for the output (a
+    flexible driveline's oscillating speed would drive it), and while either bound holds
+    the feedforward rate is ``rdot_max`` (so it asks for the limit's current), not the
+    difference of ``r_g``, which would differentiate the noisy output. The linear model
+    underrates the road load at high speed, so a governor on the model alone runs ahead of
+    the car; where it then met a levelling or falling reference, its rate and with it the
+    feedforward fell at once while the car was still far below, and the command dropped
+    under the limit. Bounded by the car, ``r_g`` meets ``r`` only within ``lead`` of it.
+    ``r_g`` and its rate give the state and duty the linear model needs to follow them,
     ``x_r = x_op + N_x dr + x_1 rdot`` and ``u_r = u_op + N_u dr + u_1 rdot``
     (``dr = r_g - r_op``). The law is ``v = u_r - K_x (x_hat - x_r) - K_i x_i``, clipped to
     [u_min, u_max]; the integrator integrates ``r_g - C x_hat``. On a reference the drive can
@@ -181,28 +193,39 @@ def lqi_ff_step(xh, r, u_a, Kx, C, x_op, Nx, x1, i_index, prm, st):
     dt = prm[Lqi.DT]
     ki = prm[Lqi.K_I]
     started = st[Law.STARTED] != 0.0
+    y = dot(C, xh)
+    v_last = st[Law.V]
+    u_last = min(max(v_last, prm[Lqi.U_MIN]), prm[Lqi.U_MAX])
+    # u_a is not NaN, and the drive applied less than the (motoring) command asked for
+    limited = started and u_a == u_a and v_last > 0.0 and u_a < u_last
     rdot = 0.0
     r_g = r
     if started:
         r_prev = st[Law.R_GOV]
-        rdot = (r - r_prev) / dt
+        rdot_max = math.inf
         if i_index >= 0 and x1[i_index] > 0.0:
             i_ss = x_op[i_index] + Nx[i_index] * (r_prev - prm[LqiFf.R_OP])
             i_lim = prm[LqiFf.I_FF_MAX]
-            y_now = dot(C, xh)
-            if y_now > 0.0 and prm[LqiFf.P_OVER_KE] < i_lim * y_now:   # above base speed
-                i_lim = prm[LqiFf.P_OVER_KE] / y_now
+            if y > 0.0 and prm[LqiFf.P_OVER_KE] < i_lim * y:   # above base speed
+                i_lim = prm[LqiFf.P_OVER_KE] / y
             rdot_max = max((i_lim - i_ss) / x1[i_index], 0.0)
-            if rdot > rdot_max:
-                rdot = rdot_max
-                r_g = r_prev + rdot * dt
+            r_g = min(r, r_prev + rdot_max * dt)
+        governed = r_g < r
+        if limited or governed:      # rise no further than lead above the output
+            r_cap = max(r_prev, y + prm[LqiFf.LEAD])
+            if r_g > r_cap:
+                r_g = r_cap
+                governed = True
+        if governed and rdot_max < math.inf:
+            rdot = rdot_max          # the feedforward asks for the limit's current
+        else:
+            rdot = (r_g - r_prev) / dt
     st[Law.R_GOV] = r_g
     dr = r_g - prm[LqiFf.R_OP]
     kdx = 0.0
     for i in range(xh.size):
         kdx += Kx[i] * (xh[i] - x_op[i] - Nx[i] * dr - x1[i] * rdot)
     u_ref = prm[Lqi.U_OP] + prm[LqiFf.N_U] * dr + prm[LqiFf.U_1] * rdot
-    y = dot(C, xh)
     e = r_g - y
     standing = r == 0.0 and abs(y) < prm[LqiFf.Y_STAND]
     if not started:
@@ -210,10 +233,8 @@ def lqi_ff_step(xh, r, u_a, Kx, C, x_op, Nx, x1, i_index, prm, st):
             st[Law.XI] = (u_ref - kdx - prm[Lqi.U_START]) / ki
         st[Law.STARTED] = 1.0
     elif ki != 0.0:
-        v_last = st[Law.V]
-        u_last = min(max(v_last, prm[Lqi.U_MIN]), prm[Lqi.U_MAX])
         gap = v_last - u_last        # the duty limits: what the clip took off
-        if u_a == u_a and v_last > 0.0 and u_a < u_last:   # u_a is not NaN
+        if limited:
             gap = v_last - u_a       # motoring, and the drive applied less than the command
         if gap != 0.0:
             st[Law.XI] = st[Law.XI] + prm[LqiFf.K_B] * gap / ki

@@ -851,6 +851,21 @@ def feedforward_gains(design: LqiDesign, lin: LinearModel) -> FeedforwardGains:
 #: when the friction brake the linear model does not know acts).
 STANDSTILL_MPS = 0.5
 
+#: While the drive limits, ``lqi_ff``'s governed reference leads the vehicle by at most this
+#: (:func:`ibev_controller.kernels.lqi_ff_step`). Assumed: 1 km/h, half the WLTP band's
+#: 2 km/h, so the governed reference meets the trace while the car is inside the band.
+GOVERNOR_LEAD_MPS = 1.0 / 3.6
+
+#: Tracking time constant of ``lqi_ff``'s back-calculation anti-windup, s: per step the
+#: integrator takes ``dt_s / TRACKING_TIME_S`` of the gap between command and applied duty.
+#: While the drive limits, the command then stays above the applied duty by about
+#: ``K_i e TRACKING_TIME_S``, which covers the steps of the feedforward where the governor
+#: hands over from the model's bound to the vehicle's; a one-step tracking (``dt_s``) left the
+#: command on the limit's edge, and such a step dropped the current under the limit.
+#: Chosen 0.1 s; every drive-quality target held from 0.05 s to 1 s, while at 0.04 s the
+#: flat run's current left the limit at 2.2 s (docs/control_laws.md).
+TRACKING_TIME_S = 0.1
+
 
 class LqiFfController(LqiController):
     """The LQI law with reference feedforward and tracking anti-windup on the applied duty
@@ -874,12 +889,16 @@ class LqiFfController(LqiController):
         The drive's shaft-power limit over the motor constant, ``p_max_w / k_e`` (A*rad/s):
         above base speed the feedforward current is limited to it over the motor speed
         (speed models; inf: no power limit).
+    lead : float
+        While the drive limits, the governed reference leads the output by at most this
+        (output units; inf: no bound).
     """
 
     def __init__(self, design: LqiDesign, ff: FeedforwardGains, i_ff_max_a: float,
                  y_stand: float, u_min: float = -1.0, u_max: float = 1.0,
                  dt_s: Optional[float] = None, bumpless: bool = True, u_start: float = 0.0,
-                 k_b: float = 1.0, i_state: str = "i_m_a", p_over_ke: float = math.inf):
+                 k_b: float = 1.0, i_state: str = "i_m_a", p_over_ke: float = math.inf,
+                 lead: float = math.inf):
         super().__init__(design, u_min=u_min, u_max=u_max, dt_s=dt_s, bumpless=bumpless,
                          u_start=u_start)
         if not (i_ff_max_a > 0 and np.isfinite(i_ff_max_a)):
@@ -900,9 +919,11 @@ class LqiFfController(LqiController):
         F = kernels.LqiFf
         if not p_over_ke > 0:
             raise ValueError(f"p_over_ke: {p_over_ke} A*rad/s, accepted > 0 (inf: no limit)")
-        prm[[F.N_U, F.U_1, F.R_OP, F.I_FF_MAX, F.K_B, F.Y_STAND, F.P_OVER_KE]] = (
+        if not lead > 0:
+            raise ValueError(f"lead: {lead}, accepted > 0 (output units; inf: no bound)")
+        prm[[F.N_U, F.U_1, F.R_OP, F.I_FF_MAX, F.K_B, F.Y_STAND, F.P_OVER_KE, F.LEAD]] = (
             ff.N_u, ff.u_1, ff.r_op, float(i_ff_max_a), float(k_b), float(y_stand),
-            float(p_over_ke))
+            float(p_over_ke), float(lead))
         self.prm = prm
 
     def step(self, x_hat: np.ndarray, r: float, u_applied: float = math.nan) -> float:
@@ -917,7 +938,9 @@ class LqiFfController(LqiController):
 def make_lqi_ff(design: LqiDesign, lin: LinearModel, i_max_a: float, dt_s: float,
                 standstill_mps: float = STANDSTILL_MPS, u_min: float = -1.0,
                 u_max: float = 1.0, p_max_w: float = math.inf,
-                k_e_vs_per_rad: float = math.nan) -> LqiFfController:
+                k_e_vs_per_rad: float = math.nan,
+                lead_mps: float = GOVERNOR_LEAD_MPS,
+                tracking_time_s: float = TRACKING_TIME_S) -> LqiFfController:
     """The drive-cycle law of a run, as the offline runner and the controller node build it.
 
     Parameters
@@ -940,6 +963,12 @@ def make_lqi_ff(design: LqiDesign, lin: LinearModel, i_max_a: float, dt_s: float
         The drive's shaft-power limit (W; inf: none) and the motor's EMF constant (V*s/rad):
         above base speed the feedforward current is limited to ``p_max_w / (k_e omega_m)``
         (speed models only: a torque model's output is no speed).
+    lead_mps : float
+        While the drive limits, the governed reference leads the vehicle by at most this
+        (:data:`GOVERNOR_LEAD_MPS`), m/s; no bound for a torque model.
+    tracking_time_s : float
+        Tracking time constant of the anti-windup (:data:`TRACKING_TIME_S`), s; at most one
+        step's worth per step (``k_b = min(1, dt_s / tracking_time_s)``).
     """
     if not (standstill_mps >= 0 and math.isfinite(standstill_mps)):
         raise ValueError(f"standstill_mps: {standstill_mps} m/s, accepted a finite speed >= 0")
@@ -950,6 +979,12 @@ def make_lqi_ff(design: LqiDesign, lin: LinearModel, i_max_a: float, dt_s: float
             raise ValueError(f"k_e_vs_per_rad: {k_e_vs_per_rad} V*s/rad, accepted a finite "
                              f"value > 0 with a finite p_max_w")
         p_over_ke = float(p_max_w) / float(k_e_vs_per_rad)
+    if not (lead_mps > 0 and math.isfinite(lead_mps)):
+        raise ValueError(f"lead_mps: {lead_mps} m/s, accepted a finite speed > 0")
+    lead = float(lead_mps) * s2o if lin.output_kind == "speed" else math.inf
+    if not (tracking_time_s > 0 and math.isfinite(tracking_time_s)):
+        raise ValueError(f"tracking_time_s: {tracking_time_s} s, accepted a finite time > 0")
     return LqiFfController(design, feedforward_gains(design, lin), i_ff_max_a=float(i_max_a),
                            y_stand=float(standstill_mps) * s2o, u_min=u_min, u_max=u_max,
-                           dt_s=dt_s, p_over_ke=p_over_ke)
+                           dt_s=dt_s, p_over_ke=p_over_ke, lead=lead,
+                           k_b=min(1.0, float(dt_s) / float(tracking_time_s)))

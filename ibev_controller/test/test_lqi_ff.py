@@ -67,6 +67,66 @@ def test_a_feasible_ramp_is_followed_and_an_infeasible_one_governed(setup):
     assert ff.r_op - 200.0 < r_g < ff.r_op and i_ff == pytest.approx(700.0, rel=1e-9)
 
 
+def _at_the_limit(setup, dr=-200.0):
+    """The model's steady state ``dr`` below the operating point, with the motor current at
+    the drive's 700 A limit (accelerating at full load)."""
+    lin, design, ff = setup
+    x = design.x_op + ff.N_x * dr
+    x[list(design.state_names).index("i_m_a")] = 700.0
+    return x
+
+
+def _limited_steps(ctl, x, r, n, y_noise=None, u_lim=0.4, start=True):
+    """``n`` periods on the state ``x`` towards ``r``, the drive applying at most ``u_lim``
+    (its limit); optional per-step noise on the speed state. Returns the commands. With
+    ``start``, a first period asks for the car's own speed (the governor starts from it)."""
+    u = ctl.step(x, float(ctl.C @ x), math.nan) if start else math.nan
+    out = []
+    for k in range(n):
+        xk = x.copy()
+        if y_noise is not None:
+            xk[0] += y_noise[k]
+        u = ctl.step(xk, r, min(u, u_lim))
+        out.append(u)
+    return np.array(out)
+
+
+def test_while_the_drive_limits_the_governed_reference_leads_the_output_by_at_most_lead(
+        setup):
+    lin, design, ff = setup
+    x = _at_the_limit(setup)                      # the car 200 rad/s below the reference
+    y = float(design.C @ x)
+    bounded = make(setup, lead=2.0, bumpless=True, u_start=0.5)
+    _limited_steps(bounded, x, ff.r_op, 2000)
+    assert bounded.st[4] == pytest.approx(y + 2.0, abs=1e-9)
+    free = make(setup, bumpless=True, u_start=0.5)  # counter-example: no lead bound
+    _limited_steps(free, x, ff.r_op, 2000)
+    assert free.st[4] > y + 20.0                  # the model's governor runs on alone
+
+
+def test_the_governed_reference_does_not_fall_with_the_output(setup):
+    lin, design, ff = setup
+    x = _at_the_limit(setup)
+    ctl = make(setup, lead=2.0, bumpless=True, u_start=0.5)
+    _limited_steps(ctl, x, ff.r_op, 2000)
+    r_g = ctl.st[4]
+    lower = x - ff.N_x * 5.0                      # the output 5 rad/s lower (a shaft swing)
+    _limited_steps(ctl, lower, ff.r_op, 10, start=False)
+    assert ctl.st[4] == r_g and r_g > float(design.C @ lower) + 2.0
+
+
+def test_at_the_limit_the_feedforward_does_not_differentiate_output_noise(setup):
+    lin, design, ff = setup
+    x = _at_the_limit(setup)
+    noise = np.random.default_rng(0).normal(0.0, 0.05, 400)  # rad/s on the speed estimate
+    u = _limited_steps(make(setup, lead=2.0, bumpless=True, u_start=0.5), x, ff.r_op, 400,
+                       y_noise=noise)[200:]
+    assert 0.0 < u.min() and u.max() < 1.0        # never clipped
+    # the state feedback alone moves the duty by K_x[omega] * 0.05 rad/s = 0.008 RMS; a
+    # feedforward rate taken from the difference of the output would add about 0.3
+    assert float(np.std(np.diff(u))) < 3.0 * abs(design.K_x[0]) * 0.05 * math.sqrt(2.0)
+
+
 def test_back_calculation_returns_the_command_to_what_the_drive_applied(setup):
     lin, design, ff = setup
     ctl = make(setup)
@@ -76,7 +136,8 @@ def test_back_calculation_returns_the_command_to_what_the_drive_applied(setup):
     assert 0.0 < v0 < 1.0 and not ctl.saturated
     xi0 = ctl.integrator
     ctl.step(x, r, v0 - 0.05)       # the drive applied 0.05 less than the command
-    # k_b = 1: the integrator moved by the whole gap, then integrated the error (1 rad/s)
+    # k_b = 1 (make's default): the integrator moved by the whole gap, then integrated the
+    # error (1 rad/s)
     assert ctl.integrator == pytest.approx(xi0 + 0.05 / design.K_i + DT * 1.0, rel=1e-9)
 
 
@@ -110,3 +171,5 @@ def test_parameters_are_validated(setup):
         LqiFfController(design, ff, i_ff_max_a=0.0, y_stand=1.0, dt_s=DT)
     with pytest.raises(ValueError, match=r"k_b: 1.5, accepted \(0, 1\]"):
         LqiFfController(design, ff, i_ff_max_a=700.0, y_stand=1.0, dt_s=DT, k_b=1.5)
+    with pytest.raises(ValueError, match=r"lead: 0.0, accepted > 0"):
+        LqiFfController(design, ff, i_ff_max_a=700.0, y_stand=1.0, dt_s=DT, lead=0.0)

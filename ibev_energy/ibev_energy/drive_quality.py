@@ -916,8 +916,9 @@ def as_report(result: DriveQualityResult) -> Dict[str, Any]:
 #: Excursions listed in a report block (the count and seconds cover all of them).
 REPORT_EXCURSIONS_MAX = 100
 #: What "at a limit" means in the reports.
-AT_LIMIT_RULE = ("ibev_plant.kernels.limiter_side > 0 for the sample of the step: the drive's "
-                 "motoring limit had changed the previous command's voltage")
+AT_LIMIT_RULE = ("ibev_plant.kernels.at_full_load for the sample of the step: the drive's "
+                 "limiter cut the command, the duty is full, or the motor current is within "
+                 "2 % of the motoring limit in force")
 
 
 def report_block(result: DriveQualityResult, vehicle: VehicleQuality,
