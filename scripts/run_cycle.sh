@@ -40,6 +40,10 @@ Options:
   --time-mode T     sim (default: lock-step simulated time, as fast as the nodes go) or
                     realtime (the simulated plant on the wall clock at --rate-hz; the run
                     lasts the cycle's duration)
+  --plant P         sim (default: the simulated plant) or external: every node but the
+                    plant; a vehicle driver on the same ROS_DOMAIN_ID and namespace takes
+                    its place (needs --time-mode realtime; the script prints what it must
+                    publish and waits IBEV_DRIVER_TIMEOUT_S, default 60 s, for it)
   --noise           measurement noise on the output y (variance R_vv = 0.2)
   --seed N          seed of the noise generator, integer >= 0 (default 0)
   --vehicle V       vehicle of the plant and the design: a name (--list-vehicles; a family
@@ -87,7 +91,7 @@ in_list() { local x="$1"; shift; for v in "$@"; do [ "$v" = "$x" ] && return 0; 
 need_value() { [ $# -ge 2 ] && [ -n "$2" ] || die_usage "$1 needs a value"; }
 
 MODEL=IMK-1; CYCLE=flat; ESTIMATOR=$DEFAULT_ESTIMATOR; CONTROLLER=$DEFAULT_CONTROLLER; MODE=processes; TIME_MODE=sim; RATE_HZ=100; NOISE=0; SEED=0; OUT=""
-PARAMS=""; VEHICLE_ARG=""; LIST_VEHICLES=0
+PARAMS=""; VEHICLE_ARG=""; LIST_VEHICLES=0; PLANT_SRC=sim
 ROS_EXTRA=()
 while [ $# -gt 0 ]; do
   case "$1" in
@@ -106,6 +110,8 @@ while [ $# -gt 0 ]; do
     --rate-hz) need_value "$@"; RATE_HZ="$2"; shift 2
       [[ "$RATE_HZ" =~ ^[0-9]+([.][0-9]+)?$ ]] && awk -v r="$RATE_HZ" 'BEGIN{exit !(r>=1 && r<=10000)}' \
         || die_usage "--rate-hz '$RATE_HZ' is not accepted; accepted: a number from 1 to 10000" ;;
+    --plant) need_value "$@"; PLANT_SRC="$2"; shift 2
+      in_list "$PLANT_SRC" sim external || die_usage "--plant '$PLANT_SRC' is not accepted; accepted: sim external" ;;
     --noise) NOISE=1; shift ;;
     --seed) need_value "$@"; SEED="$2"; shift 2
       [[ "$SEED" =~ ^[0-9]+$ ]] || die_usage "--seed '$SEED' is not accepted; accepted: an integer >= 0" ;;
@@ -116,9 +122,17 @@ while [ $# -gt 0 ]; do
     --vehicle) need_value "$@"; VEHICLE_ARG="$2"; shift 2 ;;
     --list-vehicles) LIST_VEHICLES=1; shift ;;
     --) shift; ROS_EXTRA=("$@"); break ;;
-    *) die_usage "unknown option '$1'; accepted: --model --cycle --estimator --controller --mode --time-mode --rate-hz --noise --seed --out --params --vehicle --list-vehicles --help, then -- ROS_ARGS" ;;
+    *) die_usage "unknown option '$1'; accepted: --model --cycle --estimator --controller --mode --time-mode --rate-hz --plant --noise --seed --out --params --vehicle --list-vehicles --help, then -- ROS_ARGS" ;;
   esac
 done
+
+[ "$PLANT_SRC" = external ] && [ "$TIME_MODE" != realtime ] \
+  && die_usage "--plant external needs --time-mode realtime (a vehicle driver runs on the wall clock; sim mode's lock-step is the simulated plant's)"
+DRIVER_TIMEOUT_S="${IBEV_DRIVER_TIMEOUT_S:-60}"
+if [ "$PLANT_SRC" = external ]; then
+  [[ "$DRIVER_TIMEOUT_S" =~ ^[0-9]+([.][0-9]+)?$ ]] && awk -v t="$DRIVER_TIMEOUT_S" 'BEGIN{exit !(t>0)}' \
+    || die_usage "IBEV_DRIVER_TIMEOUT_S '$DRIVER_TIMEOUT_S' is not accepted; accepted: a number of seconds > 0"
+fi
 
 bash "$ROOT/scripts/setup.sh"
 BIN="$ROOT/.venv/bin"
@@ -215,10 +229,21 @@ fi
 cat "$plan_err" >> "$LOG"; rm -f -- "$plan_err"
 [ -n "$VEHICLE_FILE" ] && rm -f -- "$OUT/.vehicle-params.yaml"
 eval "$PLAN"   # NODES, N_STEPS, VEHICLE, DESIGN_MODEL, PLANT_MODEL, DURATION_S
+if [ "$PLANT_SRC" = external ]; then   # the driver takes the plant's place on the graph
+  NODES="$(awk -v n="$NODES" 'BEGIN{k = split(n, a, ","); s = ""
+    for (i = 1; i <= k; i++) if (a[i] != "plant") s = s (s == "" ? "" : ",") a[i]; print s}')"
+fi
 [ -n "$VEHICLE" ] && say "vehicle parameters $VEHICLE (plant and design model)"
 say "design $DESIGN_MODEL on plant $PLANT_MODEL: $N_STEPS steps ($DURATION_S s simulated); nodes $NODES"
 
 ROS_ARGS=(--ros-args --params-file "$OUT/params.yaml" "${ROS_EXTRA[@]}")
+if [ "$PLANT_SRC" = external ]; then
+  say "plant: external. A vehicle driver on ROS_DOMAIN_ID=$ROS_DOMAIN_ID (namespace of the ROS args) takes its place; within $DRIVER_TIMEOUT_S s (IBEV_DRIVER_TIMEOUT_S) it"
+  say "  publishes plant/start once, latched (std_msgs/Header, stamp t_0 = its step 0), before its first sample;"
+  say "  then at $RATE_HZ Hz, stamped t_0 + k/$RATE_HZ s: plant/joint_states, plant/battery (ROS sign: current < 0 discharging), plant/motor (x i_m A, y applied V_m V, z V_b V), plant/vehicle_speed;"
+  say "  subscribes control/command (x = duty in [-1, 1]; apply the latest valid one) and reference/end (latched: stop after that step);"
+  say "  QoS reliable, depth 100 (plant/start: transient local, depth 1). The whole table: README.md, 'Topic contract'."
+fi
 
 # ------------------------------------------------------------------ process supervision
 # Fault policy (docs/ros_runtime.md, "Faults and interrupts"):
@@ -275,6 +300,8 @@ describe_exit() {  # name, status -> text
     echo "was killed by signal $((rc - 128)) (SIG$(kill -l $((rc - 128)) 2>/dev/null || echo '?'))"
   elif [ "$name" = plant ] && [ "$rc" = 3 ]; then
     echo "exited with status 3 (watchdog: safe command applied, run incomplete)"
+  elif [ "$name" = driver_wait ] && [ "$rc" = 1 ]; then
+    echo "found no vehicle driver within $DRIVER_TIMEOUT_S s (IBEV_DRIVER_TIMEOUT_S; which topics lack a publisher: run.log)"
   else
     echo "exited with status $rc"
   fi
@@ -398,6 +425,9 @@ else
   IFS=, read -r -a node_list <<< "$NODES"
   for n in "${node_list[@]}"; do start "$n" "$BIN/$n" "${ROS_ARGS[@]}"; done
 fi
+if [ "$PLANT_SRC" = external ]; then
+  start driver_wait "$BIN/python" -m ibev_energy.driver_wait --timeout-s "$DRIVER_TIMEOUT_S" "${ROS_ARGS[@]}"
+fi
 
 # (the timers' output goes to /dev/null: a lingering sleep must not hold the caller's pipes)
 ( sleep "$TIMEOUT_S"; kill -USR1 $$ 2>/dev/null ) >/dev/null 2>&1 </dev/null &
@@ -409,8 +439,12 @@ while :; do
   read -r -a alive <<< "$(running)"
   [ "${#alive[@]}" -gt 0 ] || break
   [ -z "$INTERRUPTED" ] && [ "$TIMED_OUT" = 0 ] && [ "$GRACE_OVER" = 0 ] || break
-  if [ -n "$GRACE_TIMER" ] && ! running_named plant; then
-    say "the plant (time master) is gone: nothing can advance; stopping the other nodes"
+  if [ -n "$GRACE_TIMER" ] && { [ "$PLANT_SRC" = external ] || ! running_named plant; }; then
+    if [ "$PLANT_SRC" = external ]; then
+      say "a fault with an external plant: this script cannot make the driver go safe; stopping the nodes"
+    else
+      say "the plant (time master) is gone: nothing can advance; stopping the other nodes"
+    fi
     settle_monitor
     break
   fi

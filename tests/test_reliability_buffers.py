@@ -64,7 +64,7 @@ def test_realtime_controller_fed_references_only_stays_bounded(ros_nodes, spin_u
 
     from ibev_controller.node import ControllerNode, ControllerNodeParams
     from ibev_msgs_py import convert
-    from ibev_msgs_py.ros import make_executor, topic_qos
+    from ibev_msgs_py.ros import make_executor, publish_start, topic_qos
 
     class Law:
         def step(self, x_hat, r):
@@ -78,6 +78,7 @@ def test_realtime_controller_fed_references_only_stays_bounded(ros_nodes, spin_u
                                                      max_pending_steps=keep), context=ctx)
     drv = rclpy.create_node("driver", context=ctx)
     made += [ctl, drv]
+    drv.start_pub = publish_start(drv, 0)  # the start protocol: step 0 at stamp 0
     pub_ref = drv.create_publisher(TwistStamped, contract.SPEED_REFERENCE,
                                    topic_qos(contract.SPEED_REFERENCE))
     pub_state = drv.create_publisher(JointState, contract.ESTIMATE, topic_qos(contract.ESTIMATE))
@@ -126,7 +127,7 @@ def test_realtime_estimator_without_x0_buffers_a_bounded_number_of_samples(ros_n
 
     from ibev_estimator.node import EstimatorNode, EstimatorNodeParams
     from ibev_msgs_py import convert
-    from ibev_msgs_py.ros import make_executor, topic_qos
+    from ibev_msgs_py.ros import make_executor, publish_start, topic_qos
 
     ctx, made = ros_nodes
     keep = 30
@@ -137,6 +138,7 @@ def test_realtime_estimator_without_x0_buffers_a_bounded_number_of_samples(ros_n
                                                    max_pending_steps=keep), context=ctx)
     drv = rclpy.create_node("driver", context=ctx)
     made += [est, drv]
+    drv.start_pub = publish_start(drv, 0)  # the start protocol: step 0 at stamp 0
     drv.create_publisher(Vector3Stamped, contract.COMMAND, topic_qos(contract.COMMAND))
     pub_js = drv.create_publisher(JointState, contract.JOINT_STATES,
                                   topic_qos(contract.JOINT_STATES))

@@ -250,7 +250,7 @@ def test_controller_never_commands_without_state_and_warns_once(ros_nodes, spin_
 
     from ibev_controller.node import ControllerNode, ControllerNodeParams
     from ibev_msgs_py import contract, convert
-    from ibev_msgs_py.ros import make_executor, topic_qos
+    from ibev_msgs_py.ros import make_executor, publish_start, topic_qos
 
     class Law:
         def step(self, x_hat, r):
@@ -264,6 +264,7 @@ def test_controller_never_commands_without_state_and_warns_once(ros_nodes, spin_
     import rclpy
     drv = rclpy.create_node("driver", context=ctx)
     made += [ctl, drv]
+    drv.start_pub = publish_start(drv, 0)  # the start protocol: step 0 at stamp 0
     pub_state = drv.create_publisher(JointState, contract.ESTIMATE, topic_qos(contract.ESTIMATE))
     pub_ref = drv.create_publisher(TwistStamped, contract.SPEED_REFERENCE,
                                    topic_qos(contract.SPEED_REFERENCE))

@@ -316,9 +316,11 @@ def test_monitor_history_depth_by_mode(tmp_path, mode, depth, expected):
         mon = EnergyMonitor(params=MonitorNodeParams(run_dir=str(tmp_path), time_mode=mode,
                                                      queue_depth=depth), context=ctx)
         depths = {s.topic_name: s.qos_profile.depth for s in mon.subs}
-        assert {t: d for t, d in depths.items() if t != "/" + C.PROFILE_END} == \
+        latched = ("/" + C.PROFILE_END, "/" + C.PLANT_START)
+        assert {t: d for t, d in depths.items() if t not in latched} == \
             {"/" + t.name: expected for t in C.loop_topics()}
-        assert depths["/" + C.PROFILE_END] == 1  # the latched end keeps the contract's QoS
+        # the latched end and start keep the contract's QoS
+        assert [depths[t] for t in latched] == [1, 1]
         assert (mon.pub_ack is not None) == (mode == "sim")  # acks only in sim mode
         mon.destroy_node()
     finally:

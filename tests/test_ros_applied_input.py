@@ -65,7 +65,7 @@ def estimator_rig(ros_nodes, spin_until, time_mode):
 
     from ibev_estimator.node import EstimatorNode, EstimatorNodeParams
     from ibev_msgs_py import convert
-    from ibev_msgs_py.ros import make_executor, topic_qos
+    from ibev_msgs_py.ros import make_executor, publish_start, topic_qos
 
     ctx, made = ros_nodes
     cores = []
@@ -80,6 +80,7 @@ def estimator_rig(ros_nodes, spin_until, time_mode):
     pub_js = drv.create_publisher(JointState, contract.JOINT_STATES,
                                   topic_qos(contract.JOINT_STATES))
     pub_m = drv.create_publisher(Vector3Stamped, contract.MOTOR, topic_qos(contract.MOTOR))
+    drv.start_pub = publish_start(drv, 0)  # realtime: step 0 at stamp 0 (the start protocol)
     ex = make_executor("single", context=ctx)
     ex.add_node(est)
     ex.add_node(drv)
@@ -161,7 +162,7 @@ def controller_rig(ros_nodes, spin_until, time_mode):
 
     from ibev_controller.node import ControllerNode, ControllerNodeParams
     from ibev_msgs_py import convert
-    from ibev_msgs_py.ros import make_executor, topic_qos
+    from ibev_msgs_py.ros import make_executor, publish_start, topic_qos
 
     ctx, made = ros_nodes
     law = RecordingLaw()
@@ -180,6 +181,7 @@ def controller_rig(ros_nodes, spin_until, time_mode):
     drv.create_subscription(Vector3Stamped, contract.COMMAND,
                             lambda m: cmds.append(convert.stamp_of(m)),
                             topic_qos(contract.COMMAND))
+    drv.start_pub = publish_start(drv, 0)  # realtime: step 0 at stamp 0 (the start protocol)
     ex = make_executor("single", context=ctx)
     ex.add_node(ctl)
     ex.add_node(drv)

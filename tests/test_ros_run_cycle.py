@@ -104,3 +104,71 @@ def test_realtime_flat_cycle_runs_on_the_wall_clock_lossless(tmp_path, run_scrip
     assert wall_s >= 14.0, wall_s  # 1500 periods of 10 ms cannot pass faster
     assert "run complete, lossless; 1500 steps" in res.stderr
     assert rep["drive_quality"]["dq_steps"] == 1500
+
+
+def test_external_plant_needs_realtime_and_a_known_value():
+    sim = procs.run(["bash", SCRIPT, "--plant", "external"], 120.0)
+    assert sim.returncode == 2 and "--plant external needs --time-mode realtime" in sim.stderr
+    bad = procs.run(["bash", SCRIPT, "--plant", "hil", "--time-mode", "realtime"], 120.0)
+    assert bad.returncode == 2 and "accepted: sim external" in bad.stderr
+    wait = procs.run(["bash", SCRIPT, "--plant", "external", "--time-mode", "realtime"], 120.0,
+                     env=dict(__import__("os").environ, IBEV_DRIVER_TIMEOUT_S="0"))
+    assert wait.returncode == 2 and "IBEV_DRIVER_TIMEOUT_S '0'" in wait.stderr
+
+
+def _alive(pids):
+    import os
+    alive = []
+    for pid in pids:
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            continue
+        alive.append(pid)
+    return alive
+
+
+@pytest.mark.ros
+@pytest.mark.slow
+def test_external_plant_without_a_driver_exits_nonzero_and_leaves_no_process(tmp_path,
+                                                                             run_script):
+    out = tmp_path / "nodriver"
+    res = run_script(["--plant", "external", "--time-mode", "realtime", "--mode", "composed",
+                      "--out", out], IBEV_DRIVER_TIMEOUT_S="5")
+    assert res.returncode == 1, res.describe()
+    assert "publishes plant/start once, latched" in res.stderr  # what a driver must do
+    assert "found no vehicle driver within 5 s" in res.stderr
+    assert "no publisher of plant/start, plant/joint_states" in (out / "run.log").read_text()
+    pids = [int(line.split()[1]) for line in (out / "pids").read_text().splitlines()]
+    assert len(pids) == 2 and _alive(pids) == []  # composed and driver_wait, both gone
+
+
+@pytest.mark.ros
+@pytest.mark.slow
+def test_external_plant_with_a_driver_process_runs_lossless(tmp_path, ros_env):
+    """The simulated plant started by hand as the 'driver' (it keeps the contract and the
+    start protocol) on the run's parameters: the same run directory, complete, lossless."""
+    import time
+    out = tmp_path / "ext"
+    env = ros_env()
+    run = procs.Child(["bash", str(SCRIPT), "--plant", "external", "--time-mode", "realtime",
+                       "--mode", "composed", "--out", str(out)], env=env,
+                      log_dir=tmp_path / "script", name="run_cycle",
+                      extra_logs=[out / "run.log"])
+    t_end = time.monotonic() + 300.0
+    while not (out / "params.yaml").exists():
+        assert run.running() and time.monotonic() < t_end, run.describe()
+        time.sleep(0.1)
+    driver = procs.Child([str(ROOT / ".venv" / "bin" / "plant"), "--ros-args", "--params-file",
+                          str(out / "params.yaml")], env=env, log_dir=tmp_path / "driver",
+                         name="driver")
+    try:
+        assert run.wait(600.0) == 0, run.describe()
+        assert driver.wait(60.0) == 0, driver.describe()
+    finally:
+        driver.stop()
+        run.stop()
+    rep = json.loads((out / "report.json").read_text())
+    assert rep["complete"] is True and "lossless" not in rep
+    assert rep["steps"] == 1500 and rep["missing_steps"] == 0
+    assert "driver_wait: driver found" in (out / "run.log").read_text()

@@ -228,9 +228,11 @@ class ControllerNode(IbevNode):
         self.last_stamp = -1
         self.end_stamp: Optional[int] = None
         self.steps = 0
-        # inputs: sim stamps exactly k * dt_ns from 0; realtime: the grid of the first stamp
+        # inputs: sim stamps exactly k * dt_ns from 0; realtime: from t_0 of plant/start
         self.make_input_guard(p.dt_ns, 0 if p.time_mode == "sim" else None,
                               exact=p.time_mode == "sim")
+        if p.time_mode == "realtime":
+            self.await_start(p.ready_timeout_s)
         # state timeout: monotonic times of the last state and of the first check that saw a
         # reference waiting (None: none waits); warned once per gap
         self._state_seen_s: Optional[float] = None

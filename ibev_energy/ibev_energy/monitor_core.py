@@ -347,6 +347,8 @@ class RunMonitor:
             Receive time (the bag's log time); its span over the loop messages is the
             report's ``wall_s`` (the same figure live and from the bag).
         """
+        if topic == contract.PLANT_START:
+            return self._start(msg)
         if topic != contract.PROFILE_END and topic not in self.accepted:
             return None
         if log_time_ns is not None and topic in self.accepted:
@@ -365,6 +367,22 @@ class RunMonitor:
             self._reject(topic, rej.reason)
             return rej
         return self._file(topic, stamp, values)
+
+    def _start(self, msg: Any) -> Optional[Rejected]:
+        """``plant/start``: the run's origin ``t_0`` (the start protocol). Before any loop
+        message it fixes the origin; one that contradicts an origin already fixed (sim: 0,
+        or an earlier start) is rejected as ``duplicate``."""
+        try:
+            stamp, _ = decode(contract.PLANT_START, msg)
+            if self.origin_ns is None:
+                self.origin_ns = int(stamp)
+            elif int(stamp) != self.origin_ns:
+                raise Rejected("duplicate", f"{contract.PLANT_START}: t_0 {stamp} ns, but the "
+                               f"run's origin is {self.origin_ns} ns already")
+        except Rejected as rej:
+            self._reject(contract.PLANT_START, rej.reason)
+            return rej
+        return None
 
     def feed_raw(self, topic: str, raw, msgtype: str, fast: Any = None,
                  log_time_ns: Optional[int] = None) -> Tuple[Optional[Rejected], Optional[int]]:

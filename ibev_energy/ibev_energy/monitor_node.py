@@ -77,6 +77,9 @@ from ibev_msgs_py.ros import (IbevNode, TIME_MODES, param, qos_profile, run_node
 REALTIME_QUEUE_DEPTH = 1000
 #: Period of the check for the time master's writers (s, steady clock).
 TIME_MASTER_CHECK_S = 0.25
+#: realtime: the monitor fails when loop messages have waited this long (steady clock) for
+#: ``plant/start``. Assumed: 60 s, the other nodes' default ``ready_timeout_s``.
+START_TIMEOUT_S = 60.0
 
 INDEX_KEYS = ("J1", "J2", "J3", "J4", "E1_V2s", "E2_Wh", "E3_Wh", "E4_Wh", "E4_traction_Wh",
               "E4_regen_Wh", "friction_brake_Wh", "distance_km", "soc_end", "steps",
@@ -137,8 +140,8 @@ class MonitorNodeParams:
                                "(empty: of this node's scenario parameters)", read_only=True)
     rate_hz: float = param(100.0, "expected control rate (Hz); fixes the step grid",
                            lo=1.0, hi=10000.0, read_only=True)
-    time_mode: str = param("sim", "sim: step 0 at stamp 0; realtime: step 0 at the first "
-                           "stamp seen (a driver's clock)", choices=TIME_MODES, read_only=True)
+    time_mode: str = param("sim", "sim: step 0 at stamp 0; realtime: step 0 at t_0 of "
+                           "plant/start (a driver's clock)", choices=TIME_MODES, read_only=True)
     publish_period_s: float = param(1.0, "energy/indices period (s, wall clock)",
                                     lo=0.01, hi=3600.0)
     flush_period_s: float = param(1.0, "bag chunk flush period (s, wall clock); bounds what "
@@ -259,11 +262,16 @@ class EnergyMonitor(IbevNode):
         self.depth = p.history_depth()
         deep = qos_profile(contract.QosSpec(depth=self.depth))
         self.subs = []
+        # realtime: the start protocol; every other topic waits behind the gate for t_0
+        gate = self.open_start_gate(START_TIMEOUT_S) if p.time_mode == "realtime" else None
         for name, msgtype in bagio.recorded_topics():
             if name == contract.ENERGY_INDICES:
                 continue
             qos = deep if contract.topic(name).in_loop else topic_qos(name)
             callback = self._make_callback(name, self.resolve_topic_name(name), msgtype)
+            if gate is not None:
+                callback = (self._releasing(callback) if name == contract.PLANT_START
+                            else gate.wrap(callback))
             self.subs.append(self.create_subscription(_msg_class(msgtype), name,
                                                       self.guard(callback), qos, raw=True))
         steady = Clock(clock_type=ClockType.STEADY_TIME)
@@ -281,6 +289,15 @@ class EnergyMonitor(IbevNode):
                                f"(history depth {self.depth})")
 
     # ------------------------------------------------------------------ input
+    def _releasing(self, callback):
+        """``plant/start``'s callback: record and feed it, then open the gate once the
+        core has its origin."""
+        def on_start(raw: bytes) -> None:
+            callback(raw)
+            if self.core.origin_ns is not None:
+                self.release_start(self.core.origin_ns)
+        return on_start
+
     def _make_callback(self, name: str, resolved: str, msgtype: str):
         core, rec, fast = self.core, self.recorder, self.fast
         check_end = name in (contract.COMMAND, contract.PLANT_ENERGY, contract.PROFILE_END)

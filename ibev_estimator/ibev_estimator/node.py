@@ -192,9 +192,11 @@ class EstimatorNode(IbevNode):
         self.u_latest = 0.0
         self.last_stamp: Optional[int] = None
         self.end_stamp: Optional[int] = None
-        # sim: stamps exactly k * dt_ns from 0; realtime: the grid of the first sample
+        # sim: stamps exactly k * dt_ns from 0; realtime: from t_0 of plant/start
         self.make_input_guard(p.dt_ns, 0 if p.time_mode == "sim" else None,
                               exact=p.time_mode == "sim")
+        if p.time_mode == "realtime":
+            self.await_start(p.ready_timeout_s)
         self.pub_est = self.pub(JointState, contract.ESTIMATE)
         self._est_msg = None  # the estimate message, refilled every step
         self.sub_cmd = None

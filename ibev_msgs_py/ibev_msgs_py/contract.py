@@ -9,9 +9,11 @@ Conventions
 -----------
 * All names are *relative*, so a whole vehicle can be namespaced (``-r __ns:=/car1``).
 * Every loop message carries ``header.stamp`` = the time of the control step it belongs
-  to, ``t_k = k * dt_ns`` nanoseconds (integer arithmetic, no float drift). In ``sim``
-  mode this is simulated time published on ``clock``; in ``realtime`` mode it is the
-  driver's sample time. A message that answers step k carries the stamp of step k.
+  to, ``t_k = t_0 + k * dt_ns`` nanoseconds (integer arithmetic, no float drift). In
+  ``sim`` mode ``t_0 = 0`` and this is simulated time published on ``clock``; in
+  ``realtime`` mode it is the driver's sample time, and ``t_0`` is what the driver
+  publishes once on ``plant/start`` (latched) before its first sample. A message that
+  answers step k carries the stamp of step k.
 * SI units everywhere; the unit is part of every label (``omega_m_radps``).
 * ROS sign convention for the battery (``sensor_msgs/BatteryState``): current is
   negative while discharging. Everywhere else in ibev (cores, reports) battery current
@@ -79,11 +81,17 @@ ESTIMATE = "estimator/state"
 COMMAND = "control/command"
 ENERGY_INDICES = "energy/indices"
 ENERGY_ACK = "energy/ack"
+PLANT_START = "plant/start"
 
 TOPICS: Tuple[Topic, ...] = (
     Topic(CLOCK, "rosgraph_msgs/msg/Clock", "plant (sim mode)",
           "clock = t_k", "ns", "-",
           in_loop=True),
+    Topic(PLANT_START, "std_msgs/msg/Header", "plant / vehicle driver",
+          "stamp = t_0, the stamp of step 0: the run's time origin and step grid "
+          "(t_k = t_0 + k dt_ns); published once, before the first sample (sim: t_0 = 0). "
+          "realtime: every node takes its step 0 from it and holds what arrives before it",
+          "ns", "t_0", qos=LATCHED_QOS, in_loop=False),
     Topic(JOINT_STATES, "sensor_msgs/msg/JointState", "plant / vehicle driver",
           "name = [motor, wheel] (+ final_drive for flexible shafts); position, velocity, "
           "effort per joint; motor velocity is the measured output y (noisy when noise is on)",

@@ -426,6 +426,11 @@ def end_from_msg(msg: Header) -> Tuple[int, str]:
     return time_to_ns(msg.stamp), str(msg.frame_id)
 
 
+def start_to_msg(t0_ns: int) -> Header:
+    """``plant/start``: stamp = t_0, the stamp of step 0 (the run's time origin)."""
+    return header(t0_ns, "")
+
+
 # --------------------------------------------------------------------------- diagnostics
 def indices_to_msg(stamp_ns: int, values: Mapping[str, object], name: str = "energy",
                    message: str = "") -> DiagnosticArray:

@@ -180,7 +180,7 @@ def decode(topic: str, msg: Any, strict: bool = True) -> Tuple[int, Dict[str, fl
     """
     if topic == contract.CLOCK:
         return _stamp(msg.clock, topic, strict), {}
-    if topic == contract.PROFILE_END:
+    if topic in (contract.PROFILE_END, contract.PLANT_START):
         return _stamp(msg.stamp, topic, strict), {}
     if topic == contract.JOINT_STATES:
         stamp = _stamp(msg.header.stamp, topic, strict)
@@ -256,7 +256,8 @@ def stamp_of(topic: str, msg: Any) -> Optional[int]:
     """The stamp of ``msg`` in ns without any value check (None if it cannot be read)."""
     try:
         t = msg.clock if topic == contract.CLOCK else (
-            msg.stamp if topic == contract.PROFILE_END else msg.header.stamp)
+            msg.stamp if topic in (contract.PROFILE_END, contract.PLANT_START)
+            else msg.header.stamp)
         return convert.time_to_ns(t)
     except (AttributeError, TypeError, ValueError):
         return None

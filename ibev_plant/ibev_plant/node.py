@@ -31,9 +31,11 @@ the plant waits for a command.
 
 realtime mode
 -------------
-A wall timer at ``rate_hz``: each tick integrates the previous step with the latest valid
-command (whatever its stamp), publishes ``plant/energy``, then the samples of the next
-step stamped ``t_first + k * dt_ns`` (sample times on the step grid). No ``clock``.
+At the start ``plant/start`` (latched) carries ``t_0``, the wall-clock stamp of step 0;
+then a wall timer at ``rate_hz``: each tick integrates the previous step with the latest
+valid command (whatever its stamp), publishes ``plant/energy``, then the samples of the
+next step stamped ``t_0 + k * dt_ns`` (sample times on the step grid). No ``clock``. (sim:
+``plant/start`` carries 0 before step 0.)
 
 Input validation (both modes; :mod:`ibev_msgs_py.validate`): a command with NaN, inf, a
 value out of bounds or outside ``[u_min, u_max]``, and any input with a bad stamp (off the
@@ -307,6 +309,7 @@ class PlantNode(IbevNode):
         self.ack_wait_max_s = 0.0  # longest hold
         self.flow_dropped: Optional[str] = None  # why flow control was dropped (None: it is not)
         self.pub_clock = self.pub(Clock, contract.CLOCK) if p.time_mode == "sim" else None
+        self.pub_start = self.pub(Header, contract.PLANT_START)  # latched: late joiners too
         self.pubs = {name: self.pub(t, name) for name, t in (
             (contract.JOINT_STATES, JointState), (contract.BATTERY, BatteryState),
             (contract.MOTOR, Vector3Stamped), (contract.VEHICLE_SPEED, TwistStamped),
@@ -436,9 +439,12 @@ class PlantNode(IbevNode):
             self.create_timer(period_s, self.guard(self._on_ack_timer),
                               clock=Clock(clock_type=ClockType.STEADY_TIME))
         if p.time_mode == "sim":
+            self.pub_start.publish(convert.start_to_msg(0))
             self._publish_step(0)
         else:
             self.t0_ns = self.get_clock().now().nanoseconds
+            # the start protocol: t_0 goes out (latched) before the first sample
+            self.pub_start.publish(convert.start_to_msg(self.t0_ns))
             self._publish_step(0)
             self.create_timer(self.dt_ns * 1e-9, self.guard(self._on_tick))
 

@@ -119,9 +119,11 @@ class ProfileNode(IbevNode):
         self.last_k = -1
         self.t0_ns: Optional[int] = None
         self.ignored = 0  # inputs rejected (see self.inputs for topic and reason)
-        # sim: steps from stamp 0; realtime: from the first sample's stamp
+        # sim: steps from stamp 0; realtime: from t_0 of plant/start (the start protocol)
         self.make_input_guard(self.dt_ns, 0 if p.time_mode == "sim" else None,
                               exact=p.time_mode == "sim")
+        if p.time_mode == "realtime":
+            self.await_start(p.ready_timeout_s)
         self.pub_speed = self.pub(TwistStamped, contract.SPEED_REFERENCE)
         self._speed_msg = self._grade_msg = None  # refilled every step
         self.pub_grade = self.pub(Vector3Stamped, contract.GRADE_REFERENCE) if p.publish_grade \

@@ -52,7 +52,8 @@ except ImportError:  # pragma: no cover - every rclpy of Jazzy has it
 
 from ibev_msgs_py import cdr, contract
 from ibev_msgs_py.linear_model import LinearModel
-from ibev_msgs_py.validate import InputGuard
+from ibev_msgs_py.start_gate import StartGate
+from ibev_msgs_py.validate import InputGuard, Rejected, decode
 
 #: Prefix of the one stdout line per node with its input rejections (``inputs_report``).
 INPUTS_PREFIX = "IBEV_INPUTS "
@@ -259,6 +260,17 @@ def config_file_error(node: str, name: str, path: Any, accepted: str,
                        f"{describe_file_error(exc, name, path)}; accepted: {accepted}")
 
 
+def publish_start(node: Node, t0_ns: int):
+    """The start protocol, driver side: publish ``plant/start`` (latched) stamped ``t0_ns``,
+    the stamp of step 0, from ``node``. Call it once, before the first sample. Returns the
+    publisher: keep it alive, a latched sample lives as long as its writer."""
+    from std_msgs.msg import Header
+    from ibev_msgs_py import convert
+    pub = node.create_publisher(Header, contract.PLANT_START, topic_qos(contract.PLANT_START))
+    pub.publish(convert.start_to_msg(int(t0_ns)))
+    return pub
+
+
 class IbevNode(Node):
     """Base of every ibev node: contract QoS, guarded callbacks, readiness, done/fail.
 
@@ -296,6 +308,9 @@ class IbevNode(Node):
         self.shutdown_errors = 0
         #: :class:`~ibev_msgs_py.validate.InputGuard` of a node that validates its inputs
         self.inputs: Optional[InputGuard] = None
+        #: realtime: the gate that holds inputs until ``plant/start`` (:meth:`await_start`)
+        self.start_gate: Optional[StartGate] = None
+        self._start_hooks: List[Callable[[int], None]] = []
 
     def make_input_guard(self, dt_ns: int, origin_ns: Optional[int] = 0, exact: bool = False,
                          quiet_s: float = 2.0) -> InputGuard:
@@ -317,7 +332,11 @@ class IbevNode(Node):
         """
         if self.inputs is None:
             return None
-        return self.inputs.summary(self.get_fully_qualified_name())
+        out = self.inputs.summary(self.get_fully_qualified_name())
+        gate = self.start_gate
+        if gate is not None and gate.dropped:
+            out.setdefault("dropped", {})[f"held before {contract.PLANT_START}"] = gate.dropped
+        return out
 
     @contextlib.contextmanager
     def config_file(self, name: str, accepted: str):
@@ -344,6 +363,68 @@ class IbevNode(Node):
         """Publisher on contract topic ``name`` with the contract QoS."""
         return self.create_publisher(msg_type, name, topic_qos(name))
 
+    def await_start(self, timeout_s: float,
+                    on_start: Optional[Callable[[int], None]] = None) -> None:
+        """The realtime start protocol (:mod:`ibev_msgs_py.start_gate`): take step 0 from
+        ``plant/start`` and hold every input subscribed after this call until it came.
+
+        Call it before creating the input subscriptions. At the start ``self.inputs`` gets
+        its origin, ``on_start(t0_ns)`` runs, then the held messages go to their callbacks
+        in arrival order (:meth:`open_start_gate` for the timeout).
+        """
+        from std_msgs.msg import Header
+        if on_start is not None:
+            self._start_hooks.append(on_start)
+        self.create_subscription(Header, contract.PLANT_START, self.guard(self._on_start),
+                                 topic_qos(contract.PLANT_START))
+        self.open_start_gate(timeout_s)
+
+    def open_start_gate(self, timeout_s: float) -> StartGate:
+        """Hold the inputs subscribed from now on until :meth:`release_start`. When inputs
+        have been held for ``timeout_s`` (steady clock) without a start, the node fails
+        naming the topic: a driver that streams without ``plant/start`` is a wiring error,
+        not a hang."""
+        from rclpy.clock import Clock, ClockType
+        gate = self.start_gate = StartGate()
+
+        def check() -> None:
+            if gate.start_ns is None and gate.waiting_s() > timeout_s:
+                raise NodeFailed(
+                    f"inputs arrive but no {contract.PLANT_START} came within {timeout_s:g} s "
+                    f"({gate.held} held): a driver publishes it once, latched, with the stamp "
+                    "of its step 0, before its first sample")
+        self.create_timer(min(1.0, max(0.05, timeout_s / 10.0)), self.guard(check),
+                          clock=Clock(clock_type=ClockType.STEADY_TIME))
+        return gate
+
+    def release_start(self, t0_ns: int) -> None:
+        """The start is known: hand the held inputs on (once; later calls do nothing)."""
+        gate = self.start_gate
+        if gate is None or gate.start_ns is not None:
+            return
+        self.get_logger().info(f"run start: t_0 = {t0_ns} ns ({contract.PLANT_START}); "
+                               f"{gate.held} input(s) held before it handed on")
+        gate.open(int(t0_ns))
+
+    def _on_start(self, msg: Any) -> None:
+        try:
+            stamp, _ = decode(contract.PLANT_START, msg)
+            if self.inputs is not None:
+                stamp = self.inputs.once(contract.PLANT_START, stamp)
+        except Rejected as rej:
+            if self.inputs is not None:
+                self.inputs.reject(contract.PLANT_START, rej)
+            return
+        if self.inputs is not None and self.inputs.origin_ns is None:
+            self.inputs.origin_ns = int(stamp)
+        for hook in self._start_hooks:
+            hook(int(stamp))
+        self.release_start(int(stamp))
+
+    def gated(self, callback: Callable[[Any], None]) -> Callable[[Any], None]:
+        """``callback`` behind the start gate (unchanged when there is none)."""
+        return callback if self.start_gate is None else self.start_gate.wrap(callback)
+
     def sub(self, msg_type, name: str, callback: Callable[[Any], None], raw: bool = False,
             light: bool = False):
         """Subscription on contract topic ``name``; an exception in ``callback`` fails the node.
@@ -361,8 +442,8 @@ class IbevNode(Node):
             if msgtype in cdr.LIGHT:
                 callback = _light_reader(msg_type, msgtype, callback)
                 raw = True
-        return self.create_subscription(msg_type, name, self.guard(callback), topic_qos(name),
-                                        raw=raw)
+        return self.create_subscription(msg_type, name, self.guard(self.gated(callback)),
+                                        topic_qos(name), raw=raw)
 
     def guard(self, callback: Callable[..., None]) -> Callable[..., None]:
         """Wrap ``callback`` so that an exception ends the node with the error logged.
