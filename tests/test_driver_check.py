@@ -48,9 +48,17 @@ class Driver:
     offset_topic: str = ""  # this topic stamped 8 ms after the others (2/5 period)
     burst: bool = False  # every message received twice as fast as the rate
     extra: tuple = ()  # sim-only topics it also publishes
+    start: str = "first"  # plant/start: "first" (the first sample's stamp), "none", "late"
+                          # (after the first sample), "off_grid" (2/5 period off), "twice"
 
     def messages(self):
         """(topic, msgtype, recv_ns, message) in publishing order."""
+        t0 = T0_NS - 1_000_000  # the first sample's stamp (its jitter is -1 ms)
+        starts = {"first": [t0], "none": [], "late": [t0 + DT_NS], "twice": [t0, t0 + DT_NS],
+                  "off_grid": [t0 - DT_NS * 2 // 5]}[self.start]
+        for t in starts:
+            yield (contract.PLANT_START, contract.topic(contract.PLANT_START).msg_type, T0_NS,
+                   convert.start_to_msg(t))
         for k in range(self.n_steps):
             t = T0_NS + k * DT_NS + ((k * 7919) % 2001 - 1000) * 1000  # +-1 ms jitter
             v = 20.0 * (1.0 - math.exp(-k * DT_NS * 1e-9 / 1.5))
@@ -99,6 +107,8 @@ def good_endpoints(**change):
     subscriptions; ``change`` replaces entries."""
     pubs = {t: [Endpoint("/vehicle_driver", contract.topic(t).msg_type, "reliable", "volatile",
                          None)] for t in dc.DRIVER_TOPICS}
+    pubs[dc.START_TOPIC] = [Endpoint("/vehicle_driver", contract.topic(dc.START_TOPIC).msg_type,
+                                     "reliable", "transient_local", None)]
     subs = {contract.COMMAND: [Endpoint("/vehicle_driver",
                                         contract.topic(contract.COMMAND).msg_type,
                                         "reliable", "volatile")],
@@ -146,6 +156,9 @@ def test_good_driver_every_check_ok():
     assert checks[(contract.COMMAND, "subscribed")] == "ok"
     assert checks[(contract.PROFILE_END, "subscribed")] == "ok"
     assert checks[(contract.PLANT_STATE, "present")] == "skip"  # optional, not published
+    assert checks[(dc.START_TOPIC, "start")] == "ok" and checks[(dc.START_TOPIC, "qos")] == "ok"
+    assert "the first plant/joint_states sample heard is step 0" in detail(
+        rep, dc.START_TOPIC, "start")
     fig = rep["topics"][contract.JOINT_STATES]
     assert fig["count"] == N_STEPS and fig["missing_steps"] == 0
     assert fig["rate_hz_stamps"] == pytest.approx(RATE_HZ, rel=1e-3)  # +-1 ms over 2 s
@@ -194,6 +207,18 @@ COUNTER_EXAMPLES = [
      (contract.MOTOR, "common_grid"), "not on the grid of plant/joint_states"),
     ("received faster than the rate", Driver(burst=True), {},
      [(t, "rate") for t in dc.DRIVER_TOPICS], "received at 100 Hz"),
+    ("no plant/start", Driver(start="none"), {dc.START_TOPIC: []},
+     (dc.START_TOPIC, "start"), "realtime nodes hold every sample until it comes"),
+    ("plant/start after the first sample", Driver(start="late"), {},
+     (dc.START_TOPIC, "start"), "the nodes reject samples before t_0 as stale"),
+    ("plant/start off the grid", Driver(start="off_grid"), {},
+     (dc.START_TOPIC, "start"), "off the grid t_0 + k dt"),
+    ("two different starts", Driver(start="twice"), {},
+     (dc.START_TOPIC, "start"), "2 starts with different stamps"),
+    ("plant/start not latched", Driver(),
+     {dc.START_TOPIC: [Endpoint("/vehicle_driver", "std_msgs/msg/Header", "reliable",
+                                "volatile", None)]},
+     (dc.START_TOPIC, "qos"), "durability volatile"),
     ("plant/motor y and z swapped", Driver(swap_motor_yz=True), {},
      (contract.MOTOR, "v_b_match"), "plant/motor z = 36.0 V"),
     ("joint missing", Driver(joints=("motor",)), {},
@@ -304,7 +329,8 @@ def test_no_driver_every_topic_missing():
     rep = DriverCheck(CheckConfig(rate_hz=RATE_HZ)).report(listened_s=3.0)
     assert sorted(failures(rep)) == sorted(
         [(t, "present") for t in dc.DRIVER_TOPICS] + [(t, "subscribed") for t in
-                                                      dc.SUBSCRIBED_TOPICS])
+                                                      dc.SUBSCRIBED_TOPICS]
+        + [(dc.START_TOPIC, "start")])
     assert "no publisher and no message in 3.0 s" in detail(rep, contract.MOTOR, "present")
     assert dc.exit_status(rep) == 1
 
@@ -484,7 +510,8 @@ def test_listen_to_a_live_driver(tmp_path, ros_env, ros_context, spin_until):
         rep = json.loads(wrong.stdout)
         assert {(r["topic"], r["check"]) for r in rep["rows"] if r["status"] == "FAIL"} == (
             {(t, "present") for t in dc.DRIVER_TOPICS} | {(t, "subscribed") for t in
-                                                           dc.SUBSCRIBED_TOPICS})
+                                                           dc.SUBSCRIBED_TOPICS}
+            | {(dc.START_TOPIC, "start")})
         assert f"found as {NS}/plant/motor" in detail(rep, contract.MOTOR, "present")
         assert 3.0 <= rep["listened_s"] < 30.0  # the listen time, not a wait for a driver
         assert wrong.group_members() == []
@@ -497,6 +524,8 @@ def test_listen_to_a_live_driver(tmp_path, ros_env, ros_context, spin_until):
                                        + driver.describe())
         rows = {(r["topic"], r["check"]): r for r in rep["rows"]}
         assert rows[(contract.BATTERY, "battery_sign")]["status"] == "ok"
+        # latched: heard although the driver started long before the checker
+        assert rows[(dc.START_TOPIC, "start")]["status"] == "ok"
         assert rows[(contract.JOINT_STATES, "publishers")]["detail"] == \
             f"one publisher: {NS}/vehicle_driver"
         assert f"{NS}/vehicle_driver" in rows[(contract.COMMAND, "subscribed")]["detail"]

@@ -77,6 +77,8 @@ class Harness:
             self.pubs[topic].publish(msg)
             if topic == contract.PROFILE_END:
                 self.wait(lambda: self.mon.core.end_k is not None, "reference/end")
+            elif topic == contract.PLANT_START:
+                continue  # no count moves (sim: the origin is 0 already); latched anyway
             else:
                 self.wait(lambda: self.received() >= want or self.mon.done.done(), topic)
 
@@ -248,7 +250,7 @@ def test_signals_on_the_console_script(tmp_path, sig, ros_domain, ros_env):
         for k in range(n_sent):
             for topic, msg in step_messages(spec, k):
                 pubs[topic].publish(msg)
-                n_msgs += 1
+                n_msgs += topic != contract.PLANT_START  # the start counts as no message
             ex.spin_once(timeout_sec=0.001)
         wait(lambda: seen and seen[-1]["messages_total"] >= n_msgs, "monitor took every message")
         n_seen = len(seen)

@@ -34,7 +34,10 @@ side is :mod:`ibev_energy.driver_check_node`) or from a bag (``--bag DIR``):
                  the monitor would take its energies from ``plant/energy`` instead of
                  integrating the samples); allowed when the source is a simulation;
 ``subscribed``   (live) the driver subscribes to ``control/command`` and, latched
-                 (transient local), to ``reference/end``.
+                 (transient local), to ``reference/end``;
+``start``        (realtime) ``plant/start`` came exactly once, and the first sample of
+                 ``plant/joint_states`` lies at or after its stamp t_0, on the grid
+                 ``t_0 + k dt`` (the start protocol: every node takes its step 0 from it).
 
 :class:`DriverCheck` is the core: feed it ``(topic, type, receive time, message or raw
 bytes)`` and the endpoints' QoS, then :meth:`DriverCheck.report`. It decodes every message
@@ -66,6 +69,8 @@ OPTIONAL_TOPICS = (contract.PLANT_STATE,)
 SIM_ONLY_TOPICS = (contract.CLOCK, contract.PLANT_ENERGY)
 #: What a driver subscribes to (checked live: a bag does not record subscriptions).
 SUBSCRIBED_TOPICS = (contract.COMMAND, contract.PROFILE_END)
+#: Published once, latched, before the first sample (the start protocol).
+START_TOPIC = contract.PLANT_START
 #: The topic whose grid every other one must share (the profile answers it in realtime).
 GRID_TOPIC = contract.JOINT_STATES
 #: Joints ``plant/joint_states`` must hold (``validate.KNOWN_JOINTS`` lists the allowed ones).
@@ -266,12 +271,14 @@ class DriverCheck:
         self.v_b_pairs = 0
         self.v_b_mismatch = _Count()
         self._listened_s: Optional[float] = None
+        self.start_stamps: List[int] = []  # plant/start stamps heard (one expected)
+        self.start_types: Dict[str, int] = {}
 
     # ------------------------------------------------------------------ inputs
     @staticmethod
     def watched(topic: str) -> bool:
         """True for the topics this checker looks at."""
-        return topic in DRIVER_TOPICS + OPTIONAL_TOPICS + SIM_ONLY_TOPICS
+        return topic in DRIVER_TOPICS + OPTIONAL_TOPICS + SIM_ONLY_TOPICS + (START_TOPIC,)
 
     def publishers(self, topic: str, endpoints: Sequence[Endpoint]) -> None:
         """The publishers of ``topic`` (live graph, or a bag's connections)."""
@@ -306,6 +313,9 @@ class DriverCheck:
             several samples at once, measured here under load), which is not the driver.
         """
         if not self.watched(topic):
+            return
+        if topic == START_TOPIC:
+            self._start(msgtype, msg)
             return
         st = self._stats.setdefault(topic, _TopicStats())
         st.count += 1
@@ -343,6 +353,20 @@ class DriverCheck:
             self._stamp(topic, st, stamp)
         if values is not None:
             self._values(topic, st, stamp, values)
+
+    def _start(self, msgtype: str, msg: Any) -> None:
+        self.start_types[msgtype] = self.start_types.get(msgtype, 0) + 1
+        if msgtype != contract.topic(START_TOPIC).msg_type:
+            return
+        if isinstance(msg, (bytes, bytearray, memoryview)):
+            from ibev_energy.bag import deserialize
+            try:
+                msg = deserialize(msg, msgtype)
+            except Exception:  # noqa: BLE001 - counted under its type; no stamp
+                return
+        stamp = validate.stamp_of(START_TOPIC, msg)
+        if stamp is not None:
+            self.start_stamps.append(int(stamp))
 
     def _stamp(self, topic: str, st: _TopicStats, stamp: int) -> None:
         guard = self._guards.get(topic)
@@ -437,6 +461,7 @@ class DriverCheck:
         grid_origin = self._grid_origin()
         for topic in DRIVER_TOPICS + OPTIONAL_TOPICS + SIM_ONLY_TOPICS:
             self._topic_rows(topic, row, figures, grid_origin)
+        self._start_rows(row)
         if self.cfg.source == "listen":
             for topic in SUBSCRIBED_TOPICS:
                 self._subscribed_row(topic, row)
@@ -690,6 +715,53 @@ class DriverCheck:
         else:
             row(topic, "v_b_match", True, f"z = plant/battery voltage in {self.v_b_pairs} "
                 "stamp-paired samples")
+
+    def _start_rows(self, row) -> None:
+        """``plant/start``: present once (required in realtime), t_0 at or before the first
+        sample and on its grid, and its QoS (latched)."""
+        t = START_TOPIC
+        pubs = self._pubs.get(t, [])
+        want = contract.topic(t).msg_type
+        n = len(self.start_stamps)
+        wrong = {k: c for k, c in self.start_types.items() if k != want}
+        if wrong:
+            row(t, "type", False, "; ".join(f"{c} message(s) of type {k}" for k, c in
+                                            wrong.items()) + f"; accepted {want}")
+        if n == 0:
+            if self.cfg.time_mode == "sim":
+                row(t, "start", "skip", "not published (sim: the origin is 0)")
+            else:
+                row(t, "start", False, "no plant/start " + (
+                    f"in {self._listen_text()}" if self.cfg.source == "listen"
+                    else "in the bag") + ": realtime nodes hold every sample until it comes "
+                    "(and fail after 60 s); publish it once, latched, stamped with step 0, "
+                    "before the first sample (ibev_msgs_py.ros.publish_start)")
+            if pubs:
+                self._qos_row(t, pubs, row)
+            return
+        t0 = self.start_stamps[0]
+        if len(set(self.start_stamps)) > 1:
+            row(t, "start", False, f"{n} starts with different stamps "
+                f"({', '.join(str(x) for x in sorted(set(self.start_stamps))[:3])} ns): the "
+                "nodes take the first and reject the others")
+        else:
+            js = self._stats.get(GRID_TOPIC)
+            first = None if js is None else js.first_stamp
+            if first is None:
+                row(t, "start", "skip", f"t_0 = {t0} ns; no {GRID_TOPIC} sample to compare")
+            else:
+                half = self.dt_ns // 2
+                k, rem = divmod(first - t0 + half, self.dt_ns)
+                if first < t0:
+                    row(t, "start", False, f"t_0 = {t0} ns is after the first {GRID_TOPIC} "
+                        f"sample ({first} ns): the nodes reject samples before t_0 as stale")
+                elif abs(rem - half) > self.dt_ns // 4:
+                    row(t, "start", False, f"t_0 = {t0} ns: the first {GRID_TOPIC} sample "
+                        f"({first} ns) is {rem - half} ns off the grid t_0 + k dt")
+                else:
+                    row(t, "start", True, f"t_0 = {t0} ns; the first {GRID_TOPIC} sample "
+                        f"heard is step {k}")
+        self._qos_row(t, pubs, row)
 
     def _qos_row(self, topic, endpoints, row) -> None:
         spec = contract.topic(topic).qos

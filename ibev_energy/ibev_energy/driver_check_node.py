@@ -27,7 +27,7 @@ from rclpy.signals import SignalHandlerOptions
 from ibev_energy import bag as bagio
 from ibev_energy.driver_check import (SUBSCRIBED_TOPICS, CheckConfig, DriverCheck,
                                       Endpoint, DRIVER_TOPICS, OPTIONAL_TOPICS,
-                                      SIM_ONLY_TOPICS)
+                                      SIM_ONLY_TOPICS, START_TOPIC)
 from ibev_msgs_py import contract
 from ibev_msgs_py.ros import default_environment
 
@@ -36,6 +36,9 @@ from ibev_msgs_py.ros import default_environment
 LISTEN_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000,
                         reliability=ReliabilityPolicy.RELIABLE,
                         durability=DurabilityPolicy.VOLATILE)
+START_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
+                       reliability=ReliabilityPolicy.RELIABLE,
+                       durability=DurabilityPolicy.TRANSIENT_LOCAL)
 #: Longest time spent after the listen taking what arrived within it (s).
 DRAIN_S = 2.0
 #: How often the graph is polled for endpoints (s).
@@ -89,14 +92,16 @@ class Listener:
         self.calls = 0  # callbacks run (checked or too late)
         self.first_after_s: Optional[float] = None
         self._t_end_ns: Optional[int] = None
-        self.watched = DRIVER_TOPICS + OPTIONAL_TOPICS + SIM_ONLY_TOPICS
+        self.watched = DRIVER_TOPICS + OPTIONAL_TOPICS + SIM_ONLY_TOPICS + (START_TOPIC,)
         self.names = {t: bagio.resolve(namespace, t) for t in self.watched + SUBSCRIBED_TOPICS}
         self._pubs: Dict[str, Dict[bytes, Endpoint]] = {t: {} for t in self.watched}
         self._subs: Dict[str, Dict[bytes, Endpoint]] = {t: {} for t in SUBSCRIBED_TOPICS}
         for topic in self.watched:
             msgtype = contract.topic(topic).msg_type
+            # plant/start is latched: transient local, so a driver started first is heard
+            qos = START_QOS if topic == START_TOPIC else LISTEN_QOS
             self.node.create_subscription(message_class(msgtype), self.names[topic],
-                                          self._on(topic, msgtype), LISTEN_QOS, raw=True)
+                                          self._on(topic, msgtype), qos, raw=True)
 
     def _on(self, topic: str, msgtype: str):
         feed = self.check.feed

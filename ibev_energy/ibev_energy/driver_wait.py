@@ -48,14 +48,14 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     if not a.timeout_s > 0:
         ap.error(f"--timeout-s: {a.timeout_s}, accepted a number of seconds > 0")
     import rclpy
-    rclpy.init(args=argv)
+    rclpy.init(args=["driver_wait"] + argv)
     node = rclpy.create_node("driver_wait")
+    ns = node.get_namespace()
     try:
         lacking = wait_for(node.count_publishers, a.timeout_s)
     finally:
         node.destroy_node()
         rclpy.try_shutdown()
-    ns = node.get_namespace()
     if lacking:
         print(f"driver_wait: no vehicle driver after {a.timeout_s:g} s in namespace {ns}: "
               f"no publisher of {', '.join(lacking)}", file=sys.stderr)

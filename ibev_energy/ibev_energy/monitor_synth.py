@@ -101,10 +101,13 @@ class SynthSpec:
 
 
 def step_messages(spec: SynthSpec, k: int) -> Iterator[Tuple[str, Any]]:
-    """The messages of step k in lock-step order (clock ... command, plant/energy)."""
+    """The messages of step k in lock-step order (clock ... command, plant/energy;
+    ``plant/start`` before step 0)."""
     t = contract.stamp_ns(k, spec.dt_ns)
     v = spec.speed_mps(k)
     w = spec.omega_per_mps * v
+    if k == 0:  # the start protocol: the plant's t_0 (0 in sim) before its first sample
+        yield contract.PLANT_START, convert.start_to_msg(0)
     yield contract.CLOCK, convert.clock_to_msg(t)
     yield contract.JOINT_STATES, convert.joint_states_to_msg(
         t, ["motor", "wheel"], [math.nan, math.nan], [w, v / 0.28],

@@ -179,15 +179,18 @@ def test_finish_waits_for_final_plant_energy():
     assert mon.is_finished()
 
 
-def test_realtime_origin_is_first_stamp():
+@pytest.mark.parametrize("with_start", [True, False])
+def test_realtime_origin_is_the_start_else_the_first_stamp(with_start):
+    """With ``plant/start`` the origin is its stamp; a foreign bag without one takes the
+    first stamp."""
     spec = SynthSpec(n_steps=50)
     offset = 1_700_000_000 * contract.NS_PER_S + 123  # a driver's epoch clock
 
     def shifted():
         for topic, msg in synthetic_run(spec):
-            if topic == contract.CLOCK:
+            if topic == contract.CLOCK or (topic == contract.PLANT_START and not with_start):
                 continue
-            hdr = msg if topic == contract.PROFILE_END else msg.header
+            hdr = msg if topic in (contract.PROFILE_END, contract.PLANT_START) else msg.header
             t = convert.time_to_ns(hdr.stamp) + offset
             hdr.stamp = convert.ns_to_time(t)
             yield topic, msg
@@ -196,6 +199,7 @@ def test_realtime_origin_is_first_stamp():
     rep = mon.report()
     assert rej == [] and rep["steps"] == 50 and rep["complete"] is True
     assert rep["speed_rmse_kmh"] == pytest.approx(0.36, rel=1e-9)
+    assert mon.origin_ns == offset
 
 
 def test_memory_bounded_by_window():

@@ -363,11 +363,12 @@ def test_synthetic_run_is_decoded_without_a_decline():
     for topic, msg in synthetic_run(SynthSpec(n_steps=30)):
         raw = serialize_message(msg)
         got = dec.decode(topic, raw)
-        if topic == contract.PROFILE_END:
+        if topic in (contract.PROFILE_END, contract.PLANT_START):
             continue
         assert same(got, reference(topic, raw, contract.topic(topic).msg_type))
         n += 1
-    assert n == 30 * 10 and dec.declined == {contract.PROFILE_END: 1}
+    # the once-per-run headers are not loop messages: the reference path takes them
+    assert n == 30 * 10 and dec.declined == {contract.PROFILE_END: 1, contract.PLANT_START: 1}
 
 
 # --------------------------------------------------------------------------- core

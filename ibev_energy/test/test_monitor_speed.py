@@ -90,6 +90,8 @@ def run_monitor(run_dir, fast, spec):
             pubs[topic].publish(msg)  # bytes: published as serialized
             if topic == contract.PROFILE_END:
                 wait(lambda: mon.core.end_k is not None, "reference/end")
+            elif topic == contract.PLANT_START:
+                continue  # latched; no count moves (sim: the origin is 0 already)
             else:
                 wait(lambda: received() >= want or mon.done.done(), topic)
         wait(lambda: mon.done.done(), "monitor done")
@@ -129,4 +131,5 @@ def test_fast_decode_gives_the_reference_report_and_bag(tmp_path):
     # offered to the fast decoder)
     assert fast[1] == {contract.MOTOR: 1, contract.JOINT_STATES: 1, contract.BATTERY: 1,
                        contract.PLANT_STATE: 1}
-    assert fast[2] == ref[2] and len(fast[2]) == spec.n_steps * 10 + 1 + 5
+    # ten loop topics a step, reference/end and plant/start once, five extra messages
+    assert fast[2] == ref[2] and len(fast[2]) == spec.n_steps * 10 + 2 + 5
