@@ -26,20 +26,20 @@ class Lqi(IntEnum):
     U_MIN = 2       # duty limits
     U_MAX = 3
     DT = 4          # integration period, s
-    I_HI = 5        # current-limit trips of the anti-windup, A (+-inf: none)
-    I_LO = 6
+    I_HI = 5        # estimated-current trips, used only without the applied duty, A
+    I_LO = 6        # (+-inf: none)
     BUMPLESS = 7    # 1: the first step sets the integrator so that u = U_START
     U_START = 8
+    K_B = 9         # tracking gain of the anti-windup on the applied duty (1: one step)
 
 
 class LqiFf(IntEnum):
     """Constants of :func:`lqi_ff_step` (after those of :class:`Lqi`)."""
 
-    N_U = 9         # steady-state duty per output unit of reference (deviation form)
-    U_1 = 10        # duty per unit of reference rate (ramp feedforward)
-    R_OP = 11       # output at the operating point
-    I_FF_MAX = 12   # motoring current the feedforward may ask for, A
-    K_B = 13        # tracking gain of the anti-windup (1: one step)
+    N_U = 10        # steady-state duty per output unit of reference (deviation form)
+    U_1 = 11        # duty per unit of reference rate (ramp feedforward)
+    R_OP = 12       # output at the operating point
+    I_FF_MAX = 13   # motoring current the feedforward may ask for, A
     Y_STAND = 14    # |output| below which a vehicle with zero reference stands
     P_OVER_KE = 15  # the drive's shaft-power limit over k_e, A*rad/s (inf: none); above
                     # base speed the feedforward current is limited to it over omega_m
@@ -117,34 +117,60 @@ class LawState:
 
 
 @jit
-def lqi_step(xh, r, Kx, C, x_op, i_index, prm, st):
-    """One period of the discrete LQI law; returns the duty, updates ``st``.
+def lqi_step(xh, r, u_a, Kx, C, x_op, i_index, prm, st):
+    """One period of the paper's discrete LQI law; returns the duty, updates ``st``.
 
-    ``v = u_op - K_x (x_hat - x_op) - K_i x_i``, clipped to [u_min, u_max]. Conditional
-    integration: ``x_i += dt (r - C x_hat)`` unless the command is clipped and the error
-    pushes further out, or the motor current ``x_hat[i_index]`` (``i_index < 0``: none) is at
-    a trip and the integrator pushes further into it. The first call of a bumpless law sets
-    ``x_i`` so that ``v = u_start`` exactly.
+    ``v = u_op - K_x (x_hat - x_op) - K_i x_i``, clipped to [u_min, u_max]; the integrator
+    integrates ``r - C x_hat``. No feedforward, no governor: the paper's structure.
+
+    Anti-windup by back-calculation on the applied duty, as :func:`lqi_ff_step`: with
+    ``u_a``, the duty the drive applied for the last command (NaN: not known), the
+    integrator is first moved by ``k_b`` of the gap between the last unsaturated command
+    and what was applied: ``u_a`` where the drive gave less than asked while motoring (its
+    current or power limiter), else the clipped command where the duty limits cut it. At
+    the duty limits it integrates only back inwards (conditional integration), except while
+    the drive limits: there the tracking alone bounds the integrator, so that a command
+    above the duty clip stays there instead of switching on and off it. Without
+    ``u_a`` there is no tracking; then, and only then, the estimated motor current
+    ``x_hat[i_index]`` (``i_index < 0``: none) stops the integration while it is at a trip
+    ``I_HI``/``I_LO`` and the integrator pushes further into it (callers that cannot give
+    the applied duty). The first call of a bumpless law sets ``x_i`` so that
+    ``v = u_start`` exactly.
     """
+    ki = prm[Lqi.K_I]
+    started = st[Law.STARTED] != 0.0
+    known = u_a == u_a   # not NaN
+    limited = False      # the drive applied less than the last (motoring) command
     kdx = 0.0
     for i in range(xh.size):
         kdx += Kx[i] * (xh[i] - x_op[i])
     e = r - dot(C, xh)
-    ki = prm[Lqi.K_I]
     first = False
-    if st[Law.STARTED] == 0.0:
+    if not started:
         if prm[Lqi.BUMPLESS] != 0.0 and ki != 0.0:
             st[Law.XI] = (prm[Lqi.U_OP] - kdx - prm[Lqi.U_START]) / ki
             first = True
         st[Law.STARTED] = 1.0
+    elif known and ki != 0.0:
+        v_last = st[Law.V]
+        u_last = min(max(v_last, prm[Lqi.U_MIN]), prm[Lqi.U_MAX])
+        gap = v_last - u_last        # the duty limits: what the clip took off
+        if v_last > 0.0 and u_a < u_last:
+            gap = v_last - u_a       # motoring, and the drive applied less than the command
+            limited = True
+        if gap != 0.0:
+            st[Law.XI] = st[Law.XI] + prm[Lqi.K_B] * gap / ki
     v = prm[Lqi.U_OP] - kdx - ki * st[Law.XI]
     if first:
         v = prm[Lqi.U_START]   # exact: the line above equals it only up to round-off
     u = min(max(v, prm[Lqi.U_MIN]), prm[Lqi.U_MAX])
     sat = u != v
-    ok = ((not sat) or (v > prm[Lqi.U_MAX] and ki * e > 0)
+    # while the drive limits, the tracking bounds the integrator (v settles at
+    # u_a + |K_i e| T_t); freezing it as well at the duty clip switched the command
+    # between the clip and below it every few steps
+    ok = (limited or (not sat) or (v > prm[Lqi.U_MAX] and ki * e > 0)
           or (v < prm[Lqi.U_MIN] and ki * e < 0))
-    if i_index >= 0:
+    if i_index >= 0 and not known:
         i_m = xh[i_index]
         if i_m >= prm[Lqi.I_HI] and -ki * e > 0:
             ok = False
@@ -237,7 +263,7 @@ def lqi_ff_step(xh, r, u_a, Kx, C, x_op, Nx, x1, i_index, prm, st):
         if limited:
             gap = v_last - u_a       # motoring, and the drive applied less than the command
         if gap != 0.0:
-            st[Law.XI] = st[Law.XI] + prm[LqiFf.K_B] * gap / ki
+            st[Law.XI] = st[Law.XI] + prm[Lqi.K_B] * gap / ki
     v = u_ref - kdx - ki * st[Law.XI]
     if standing and ki != 0.0:       # hold: zero duty, neither driven nor braked backwards
         st[Law.XI] = (u_ref - kdx) / ki

@@ -691,32 +691,53 @@ def design_lqi(lin: Any, q_diag: Optional[Sequence[float]] = None, r: Optional[f
         notes=tuple(notes) + dm.notes, weights=rule, scales=tuple(scale_info))
 
 
-class LqiController(kernels.LawState):
-    """Discrete LQI law with saturation, conditional-integration anti-windup, bumpless start.
+#: Tracking time constant of the back-calculation anti-windup of ``lqi`` and ``lqi_ff``, s: per step the
+#: integrator takes ``dt_s / TRACKING_TIME_S`` of the gap between command and applied duty.
+#: While the drive limits, the command then stays above the applied duty by about
+#: ``K_i e TRACKING_TIME_S``, which covers the steps of the feedforward where the governor
+#: hands over from the model's bound to the vehicle's; a one-step tracking (``dt_s``) left the
+#: command on the limit's edge, and such a step dropped the current under the limit.
+#: Chosen 0.1 s on ``lqi_ff``; every drive-quality target held from 0.05 s to 1 s, while at
+#: 0.04 s the flat run's current left the limit at 2.2 s (docs/control_laws.md). The
+#: paper's law uses the same constant (not tuned on it).
+TRACKING_TIME_S = 0.1
 
-    Per call of :meth:`step` (``x_hat`` shape (n,), reference ``r`` in output units), the
-    kernel :func:`ibev_controller.kernels.lqi_step` (which the fused loop calls too) does::
+
+class LqiController(kernels.LawState):
+    """The paper's discrete LQI law (no feedforward) with saturation, back-calculation
+    anti-windup on the applied duty, and a bumpless start.
+
+    Per call of :meth:`step` (``x_hat`` shape (n,), reference ``r`` in output units, ``u_a``
+    the duty the drive applied for the last command, NaN if not known), the kernel
+    :func:`ibev_controller.kernels.lqi_step` (which the fused loop calls too) does::
 
         dx = x_hat - x_op                     # elementwise, float64
         e  = r - float(np.dot(C, x_hat))      # tracking error
-        if not started and bumpless:          # first call: u starts at u_start (0)
-            xi = (u_op - float(np.dot(K_x, dx)) - u_start) / K_i   (if K_i != 0)
+        if not started:                       # first call: u starts at u_start (0)
+            if bumpless: xi = (u_op - float(np.dot(K_x, dx)) - u_start) / K_i  (K_i != 0)
             started = True
+        elif u_a is not NaN:                  # track what the actuator did with v_last
+            u_last = min(max(v_last, u_min), u_max)
+            limited = v_last > 0 and u_a < u_last      # the drive gave less than asked
+            gap = v_last - u_a if limited else v_last - u_last
+            xi += k_b * gap / K_i             # k_b = min(1, dt_s / tracking_time_s)
         v  = u_op - float(np.dot(K_x, dx)) - K_i * xi    # unsaturated command
         (on that first call v = u_start exactly, not its round-off)
         u  = min(max(v, u_min), u_max)
         saturated = (u != v)
         # conditional integration: freeze xi while saturated, unless the error drives
         # v back into [u_min, u_max] (the derivative of v w.r.t. time is -K_i * e)
-        ok = (not saturated) or (v > u_max and K_i * e > 0) or (v < u_min and K_i * e < 0)
-        # the drive's current limiter is a second actuator limit (only if i_limits_a given):
-        # freeze while the current is at a limit and the integrator pushes further into it
-        if i_limits_a is not None:
+        # (while the drive limits, the tracking alone bounds xi: no freeze at the clip)
+        ok = limited or (not saturated) or (v > u_max and K_i * e > 0) or (v < u_min and K_i * e < 0)
+        # without the applied duty (u_a NaN) and with i_limits_a: freeze while the
+        # estimated current is at a trip and the integrator pushes further into it
+        if u_a is NaN and i_limits_a is not None:
             i = x_hat[i_index]
             if i >= i_hi_trip and -K_i * e > 0: ok = False
             if i <= i_lo_trip and -K_i * e < 0: ok = False
         if ok:
             xi = xi + dt_s * e
+        v_last = v
         return u
 
     with ``i_hi_trip = i_max - margin * |i_max|``, ``i_lo_trip = i_min + margin * |i_min|``.
@@ -743,12 +764,19 @@ class LqiController(kernels.LawState):
         Label of the motor-current state in ``design.state_names`` (default ``i_m_a``).
     i_margin_frac : float
         Trip margin of the current condition (default 2 % of the limit).
+    tracking_time_s : float
+        Tracking time constant of the anti-windup on the applied duty
+        (:data:`TRACKING_TIME_S`), s; ``k_b = min(1, dt_s / tracking_time_s)`` per step.
     """
+
+    #: :meth:`step` takes the applied duty of the last command (the engines and the
+    #: controller node hand it ``u_a`` of the drive's sample)
+    tracks_applied_duty = True
 
     def __init__(self, design: LqiDesign, u_min: float = -1.0, u_max: float = 1.0,
                  dt_s: Optional[float] = None, bumpless: bool = True, u_start: float = 0.0,
                  i_limits_a: Optional[Tuple[float, float]] = None, i_state: str = "i_m_a",
-                 i_margin_frac: float = 0.02):
+                 i_margin_frac: float = 0.02, tracking_time_s: float = TRACKING_TIME_S):
         if not u_min < u_max:
             raise ValueError(f"u_min, u_max: [{u_min}, {u_max}], accepted u_min < u_max")
         dt = design.dt_s if dt_s is None else float(dt_s)
@@ -756,6 +784,8 @@ class LqiController(kernels.LawState):
             raise ValueError(f"dt_s: {dt_s} s, accepted > 0")
         if not u_min <= u_start <= u_max:
             raise ValueError(f"u_start: {u_start}, accepted [{u_min}, {u_max}]")
+        if not (tracking_time_s > 0 and math.isfinite(tracking_time_s)):
+            raise ValueError(f"tracking_time_s: {tracking_time_s} s, accepted a finite time > 0")
         self.design = design
         self.K_x = np.asarray(design.K_x, dtype=float)
         self.K_i = float(design.K_i)
@@ -786,10 +816,11 @@ class LqiController(kernels.LawState):
         #: constants of :func:`ibev_controller.kernels.lqi_step` (the law itself lives there)
         self.prm = np.zeros(kernels.N_LQI)
         Q = kernels.Lqi
+        self.k_b = min(1.0, dt / float(tracking_time_s))
         self.prm[[Q.U_OP, Q.K_I, Q.U_MIN, Q.U_MAX, Q.DT, Q.I_HI, Q.I_LO, Q.BUMPLESS,
-                  Q.U_START]] = (self.u_op, self.K_i, self.u_min, self.u_max, self.dt_s,
-                                 self.i_hi_trip, self.i_lo_trip, 1.0 if self.bumpless else 0.0,
-                                 self.u_start)
+                  Q.U_START, Q.K_B]] = (self.u_op, self.K_i, self.u_min, self.u_max, self.dt_s,
+                                        self.i_hi_trip, self.i_lo_trip,
+                                        1.0 if self.bumpless else 0.0, self.u_start, self.k_b)
         self.K_x = np.ascontiguousarray(self.K_x)
         self.C = np.ascontiguousarray(self.C)
         self.x_op = np.ascontiguousarray(self.x_op)
@@ -802,11 +833,13 @@ class LqiController(kernels.LawState):
             raise ValueError("speed_to_output: unknown for this design")
         return self.design.speed_to_output * float(speed_mps)
 
-    def step(self, x_hat: np.ndarray, r: float) -> float:
-        """One control period: returns the duty ``u_c``; see the class docstring."""
+    def step(self, x_hat: np.ndarray, r: float, u_applied: float = math.nan) -> float:
+        """One control period; ``u_applied``: the duty the drive applied for the last
+        command (NaN: not known, no tracking). Returns the duty ``u_c``; see the class
+        docstring."""
         x_hat = np.ascontiguousarray(x_hat, dtype=float)
-        return float(kernels.lqi_step(x_hat, float(r), self.K_x, self.C, self.x_op,
-                                      self.i_index, self.prm, self.st))
+        return float(kernels.lqi_step(x_hat, float(r), float(u_applied), self.K_x, self.C,
+                                      self.x_op, self.i_index, self.prm, self.st))
 
 
 @dataclass(frozen=True)
@@ -856,15 +889,6 @@ STANDSTILL_MPS = 0.5
 #: 2 km/h, so the governed reference meets the trace while the car is inside the band.
 GOVERNOR_LEAD_MPS = 1.0 / 3.6
 
-#: Tracking time constant of ``lqi_ff``'s back-calculation anti-windup, s: per step the
-#: integrator takes ``dt_s / TRACKING_TIME_S`` of the gap between command and applied duty.
-#: While the drive limits, the command then stays above the applied duty by about
-#: ``K_i e TRACKING_TIME_S``, which covers the steps of the feedforward where the governor
-#: hands over from the model's bound to the vehicle's; a one-step tracking (``dt_s``) left the
-#: command on the limit's edge, and such a step dropped the current under the limit.
-#: Chosen 0.1 s; every drive-quality target held from 0.05 s to 1 s, while at 0.04 s the
-#: flat run's current left the limit at 2.2 s (docs/control_laws.md).
-TRACKING_TIME_S = 0.1
 
 
 class LqiFfController(LqiController):
@@ -907,8 +931,6 @@ class LqiFfController(LqiController):
             raise ValueError(f"y_stand: {y_stand}, accepted a finite value >= 0")
         if not 0.0 < k_b <= 1.0:
             raise ValueError(f"k_b: {k_b}, accepted (0, 1]")
-        #: :meth:`step` takes the applied duty of the last command
-        self.tracks_applied_duty = True
         self.ff = ff
         self.N_x = np.ascontiguousarray(ff.N_x, dtype=float)
         self.x_1 = np.ascontiguousarray(ff.x_1, dtype=float)
@@ -921,8 +943,10 @@ class LqiFfController(LqiController):
             raise ValueError(f"p_over_ke: {p_over_ke} A*rad/s, accepted > 0 (inf: no limit)")
         if not lead > 0:
             raise ValueError(f"lead: {lead}, accepted > 0 (output units; inf: no bound)")
-        prm[[F.N_U, F.U_1, F.R_OP, F.I_FF_MAX, F.K_B, F.Y_STAND, F.P_OVER_KE, F.LEAD]] = (
-            ff.N_u, ff.u_1, ff.r_op, float(i_ff_max_a), float(k_b), float(y_stand),
+        self.k_b = float(k_b)
+        prm[kernels.Lqi.K_B] = self.k_b
+        prm[[F.N_U, F.U_1, F.R_OP, F.I_FF_MAX, F.Y_STAND, F.P_OVER_KE, F.LEAD]] = (
+            ff.N_u, ff.u_1, ff.r_op, float(i_ff_max_a), float(y_stand),
             float(p_over_ke), float(lead))
         self.prm = prm
 

@@ -21,8 +21,8 @@ duplicated, out of order; in sim mode ahead of the next step) is rejected, count
 topic and reason (one ``IBEV_INPUTS`` line at exit) and logged once per burst; nothing is
 commanded from it.
 
-The drive-cycle law (``controller: lqi_ff``, ``catalogue.APPLIED_INPUT_CONTROLLERS``) also
-takes the duty the drive applied, ``u_a = V_m / (K_c V_b)`` of the ``plant/motor`` sample
+The laws of ``catalogue.APPLIED_INPUT_CONTROLLERS`` (``lqi``, the paper's, and ``lqi_ff``,
+the drive-cycle law) also take the duty the drive applied, ``u_a = V_m / (K_c V_b)`` of the ``plant/motor`` sample
 stamped t_k (``ibev_msgs_py.drive.applied_duty``; the duty over [t_{k-1}, t_k], as the
 offline reference engine): ``u_k = ctl.step(x_hat_k, r_k, u_a)``, with ``u_a`` NaN (not
 known) for the first step it answers (k = 0 in sim; its motor sample is awaited all the
@@ -31,8 +31,8 @@ reference *and* motor sample of that stamp. In
 ``realtime`` the wait for the motor sample is bounded: when a state, reference or motor
 sample of a later stamp arrives first, the step is answered with the newest older motor
 sample (NaN if none came yet), counted as ``stand_in`` in the ``IBEV_INPUTS`` line.
-Parameters it needs: ``i_max_a`` (the feedforward's current limit) and ``k_c`` (the
-drive's voltage ratio), both required; ``standstill_mps`` (the hold) defaults to the
+Parameters they need: ``k_c`` (the drive's voltage ratio), required; for ``lqi_ff`` also
+``i_max_a`` (the feedforward's current limit), required; ``standstill_mps`` (the hold) defaults to the
 runner's ``ibev_controller.lqi.STANDSTILL_MPS``.
 
 No state, no command: the controller never commands without a state for the stamp. When
@@ -84,13 +84,14 @@ class ControllerNodeParams:
     i_min_a: float = param(math.nan, "drive current limit on the regen side for the "
                            "anti-windup (A, <= 0); NaN: none (the runner: none, the friction "
                            "brake takes over)", read_only=True)
-    i_max_a: float = param(math.nan, "drive motor-current limit for the anti-windup (A, > 0); "
-                           "NaN: no current limit (lqi_ff: required, the most current its "
-                           "feedforward asks for)", read_only=True)
+    i_max_a: float = param(math.nan, "drive motor-current limit (A, > 0): pi's anti-windup "
+                           "trip; lqi_ff: required, the most current its feedforward asks "
+                           "for; lqi: unused (it tracks the applied duty); NaN: none",
+                           read_only=True)
     k_c: float = param(math.nan, "the drive's voltage ratio K_c (V_m = K_c V_b u_c; the "
-                       "vehicle's motor.k_c): lqi_ff's applied duty V_m / (K_c V_b) of "
-                       "plant/motor; NaN: not given (lqi and pi do not use it)",
-                       read_only=True)
+                       "vehicle's motor.k_c): the applied duty V_m / (K_c V_b) of plant/motor "
+                       "for lqi and lqi_ff (required there); NaN: not given (pi does not "
+                       "use it)", read_only=True)
     p_max_w: float = param(math.nan, "lqi_ff: the drive's motoring shaft-power limit (W, the "
                            "vehicle's motor.p_max_w): above base speed its feedforward asks "
                            "for at most p_max_w / (k_e omega_m); NaN: no power limit",
@@ -127,7 +128,8 @@ class ControllerNodeParams:
             raise ValueError(f"u_min, u_max: [{self.u_min}, {self.u_max}], accepted u_min < u_max")
         parse_floats(self.q_diag)
         if self.applied_input:
-            for name in ("i_max_a", "k_c"):
+            # lqi_ff's feedforward asks for up to i_max_a; both take the applied duty (k_c)
+            for name in (("i_max_a", "k_c") if self.controller == "lqi_ff" else ("k_c",)):
                 v = getattr(self, name)
                 if not (v > 0 and math.isfinite(v)):
                     raise ValueError(f"{name}: {v} is not accepted with controller "
@@ -170,9 +172,8 @@ def make_core(p: ControllerNodeParams, lin: LinearModel):
     limits = None
     if not math.isnan(p.i_max_a):
         limits = (-math.inf if math.isnan(p.i_min_a) else p.i_min_a, p.i_max_a)
-    if p.controller == "lqi":
-        return LqiController(design, u_min=p.u_min, u_max=p.u_max, dt_s=dt_s,
-                             i_limits_a=limits)
+    if p.controller == "lqi":  # anti-windup on the applied duty: no current trip
+        return LqiController(design, u_min=p.u_min, u_max=p.u_max, dt_s=dt_s)
     from ibev_controller.pi import PiController, tune_pi
     gains = tune_pi(design, lin.A, lin.B)
     kw = {}
@@ -382,7 +383,7 @@ class ControllerNode(IbevNode):
                 self._answer(s)
 
     def _try_applied(self, stamp: Optional[int]) -> None:
-        """lqi_ff: answer every step holding state, reference and its motor sample (none
+        """lqi, lqi_ff: answer every step holding state, reference and its motor sample (none
         needed for the first step); realtime: also a step a later input has overtaken."""
         if stamp is not None:
             self.newest_seen = max(self.newest_seen, stamp)

@@ -1,11 +1,13 @@
 """LQI design and law: analytic cases, exclusion of pure integrators, saturation, anti-windup."""
 
+import math
+
 import numpy as np
 import pytest
 import scipy.linalg
 
-from ibev_controller.lqi import (LqiController, augment, design_lqi, uncontrollable_modes,
-                                 zoh)
+from ibev_controller.lqi import (TRACKING_TIME_S, LqiController, augment, design_lqi,
+                                 uncontrollable_modes, zoh)
 from ibev_msgs_py.linear_model import LinearModel
 
 
@@ -337,3 +339,75 @@ def test_a_trace_of_a_weakly_coupled_state_does_not_spoil_the_rigid_direction(mo
     assert "q_b_c" in [lin.state_names[i] for i in np.flatnonzero(N[:, 0])]
     with pytest.raises(ValueError, match="weights over combined states must be uniform"):
         design_lqi(lin, model="IMK-4")
+
+
+def _imk1_design(dt_s=0.01):
+    from ibev_plant.linearize import linearize
+    lin = linearize("IMK-1")
+    return design_lqi(lin, dt_s=dt_s, model="IMK-1")
+
+
+def _limited_run(ctl, x, r, n, u_lim, u_a_known=True):
+    """``n`` periods on state ``x`` towards ``r``; the drive applies at most ``u_lim`` of each
+    command (``u_a`` of the last command handed to the law, NaN if not ``u_a_known``)."""
+    u_a, out = math.nan, []
+    for _ in range(n):
+        u = ctl.step(x, r, u_a if u_a_known else math.nan)
+        u_a = min(u, u_lim)
+        out.append((u, ctl.u_unsat, ctl.integrator))
+    return np.array(out)
+
+
+def test_the_paper_law_tracks_the_applied_duty():
+    d = _imk1_design()
+    ctl = LqiController(d, bumpless=False)
+    assert ctl.tracks_applied_duty
+    assert ctl.k_b == pytest.approx(0.01 / TRACKING_TIME_S)
+    x = np.array(d.x_op, dtype=float)
+    r = float(d.C @ x) + 50.0                   # 50 rad/s below the reference
+    ctl.step(x, r)
+    xi0, v0 = ctl.integrator, ctl.u_unsat
+    u_a = 0.5 * min(v0, 1.0)                    # the drive applied half the command
+    ctl.step(x, r, u_a)
+    gap = v0 - u_a if v0 > 0 else 0.0
+    assert gap > 0
+    # tracking of the gap, then the integration of the error (the drive limits: no freeze)
+    assert ctl.integrator == pytest.approx(xi0 + ctl.k_b * gap / d.K_i + 0.01 * 50.0,
+                                           rel=1e-12)
+
+
+def test_while_the_drive_limits_the_command_settles_instead_of_winding_up():
+    d = _imk1_design()
+    x = np.array(d.x_op, dtype=float)
+    r = float(d.C @ x) + 5.0                    # a small error: v settles inside the clip
+    run = _limited_run(LqiController(d, bumpless=False), x, r, 2000, u_lim=0.2)
+    v = run[:, 1]
+    # v tends to u_a + |K_i e| T_t: the applied duty plus the error's tracking offset
+    assert v[-1] == pytest.approx(0.2 + abs(d.K_i) * 5.0 * TRACKING_TIME_S, rel=1e-6)
+    assert run[-1, 0] < 0.3
+    # counter-example: the same law not told the applied duty integrates the error up to
+    # the duty clip and stays there, asking five times what the drive gives
+    free = _limited_run(LqiController(d, bumpless=False), x, r, 2000, u_lim=0.2,
+                        u_a_known=False)
+    assert free[-1, 0] == 1.0 and free[-1, 1] >= 1.0
+
+
+def test_above_the_duty_clip_the_command_stays_on_it():
+    d = _imk1_design()
+    x = np.array(d.x_op, dtype=float)
+    r = float(d.C @ x) + 100.0                  # K_i e T_t >> 1: v settles above the clip
+    run = _limited_run(LqiController(d, bumpless=False), x, r, 500, u_lim=0.2)
+    assert np.all(run[100:, 0] == 1.0)          # no switching on and off the clip
+    assert np.isfinite(run[-1, 2]) and run[-1, 1] == pytest.approx(
+        0.2 + abs(d.K_i) * 100.0 * TRACKING_TIME_S, rel=1e-6)
+
+
+def test_with_the_applied_duty_the_current_trip_is_off():
+    lin = dict(soc_model())
+    lin["state_names"] = ["omega_m_radps", "i_m_a", "soc_frac"]
+    d = design_lqi(lin, q_diag=[1, 1, 1, 1], r=1.0)
+    ctl = LqiController(d, u_min=-1e9, u_max=1e9, i_limits_a=(-300.0, 700.0), bumpless=False)
+    ctl.step(np.array([0.0, 100.0, 0.9]), 100.0)
+    xi0, v0 = ctl.integrator, ctl.u_unsat
+    ctl.step(np.array([0.0, 700.0, 0.9]), 100.0, v0)  # at the trip, but the drive applied v0
+    assert ctl.integrator == pytest.approx(xi0 + 0.01 * 100.0)

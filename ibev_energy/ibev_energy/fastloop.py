@@ -13,16 +13,22 @@ Per step k:
   ``y = omega_m`` (speed models) or ``T_m`` (torque models), plus
   ``sqrt(r_vv) * n_k`` with ``n_k`` drawn in sequence from ``default_rng(seed)`` (chunk by
   chunk; the same stream as ``standard_normal(n_steps + 1)``) when noise is on;
-* estimator update with ``y_k`` (``kalman`` / ``luenberger5``: ``linear_update``;
+* estimators that predict with the applied duty (``applied_input``): for k > 0
+  ``linear_predict`` with ``u_a`` of the sample of step k, then the update (``kalman_im``,
+  ``measures_current``: ``linear_update_multi`` on ``(y_k, i_m,k)``; ``kalman``:
+  ``linear_update`` on ``y_k``);
+* the others: estimator update with ``y_k`` (``luenberger5``, ``kalman`` predicting with
+  the command: ``linear_update``;
   ``luenberger4``: ``reduced_update`` and ``reduced_estimate``; ``none``: the true state,
   when every design label is a plant state, otherwise the reference engine runs,
   :func:`supports`);
-* controller (``lqi_step`` / ``pi_step``), statistics (``estimation_error_add`` among
+* controller (``lqi_step`` / ``lqi_ff_step`` with ``u_a``, NaN unless the controller
+  ``tracks_applied_duty``; ``pi_step``), statistics (``estimation_error_add`` among
   them), trace row; the step's speed and at-limit flag (``limiter_side > 0``) are kept for
   the drive-quality kernel, which takes each chunk after it (``dq_kernels.dq_run``, the
   same per-step function the other producers call; in a tight loop of its own it costs a
   third of what it cost inside this one);
-* estimator predict with ``u_k``; plant: ``u`` clipped to [-1, 1],
+* estimator predict with ``u_k`` (those that do not take the applied duty); plant: ``u`` clipped to [-1, 1],
   ``rk4_step_inplace(model_id, x, u, grade_k, dt, n_sub, p)``.
 
 The loop runs in chunks of :data:`CHUNK` steps so that progress can be reported and a trace
@@ -54,14 +60,14 @@ from ibev_energy.scenario import (RunResult, RunStats, Scenario, Setup, build,
 #: Steps per compiled chunk (progress / trace granularity).
 CHUNK = 20000
 
-EST_NONE, EST_LINEAR, EST_REDUCED, EST_MEASURED_CURRENT = 0, 1, 2, 3
+EST_NONE, EST_LINEAR, EST_REDUCED, EST_MEASURED_CURRENT, EST_APPLIED_LINEAR = 0, 1, 2, 3, 4
 CTL_LQI, CTL_PI, CTL_LQI_FF = 0, 1, 2
 #: Indices into the statistics vector ``st``.
 ST_SQERR, ST_MAXERR, ST_SATSTEPS, ST_CURLIM, ST_REGENLIM, ST_POWLIM, ST_SPDLIM = range(7)
 N_ST = 7
 #: Indices into the run-constants vector ``rc``.
-RC_DT, RC_S2O, RC_NOISE_SD, RC_KC = range(4)
-N_RC = 4
+RC_DT, RC_S2O, RC_NOISE_SD, RC_KC, RC_TRACK = range(5)
+N_RC = 5
 
 def _drop_stale_cache() -> None:
     """Delete this module's numba cache when a kernel it calls has changed.
@@ -134,6 +140,10 @@ def _chunk(k0, k1, model_id, torque_out, p, n_sub, x, work, sig, up,
             y2[0] = y
             y2[1] = x[K.S.I_M]
             EK.linear_update_multi(xh, L2, C2, y2, innov)
+        elif est_kind == EST_APPLIED_LINEAR:
+            if k > 0:
+                EK.linear_predict(xh, Ad, Bd, cd, u_a, ework)
+            EK.linear_update(xh, L, Ce, y)
         elif est_kind == EST_LINEAR:
             EK.linear_update(xh, L, Ce, y)
         elif est_kind == EST_REDUCED:
@@ -147,10 +157,11 @@ def _chunk(k0, k1, model_id, torque_out, p, n_sub, x, work, sig, up,
         # ---- controller step(x_hat_k, r_k) ----
         v_ref = ref_v[k - k0]
         r = s2o * v_ref
+        u_t = u_a if rc[RC_TRACK] != 0.0 else math.nan   # what the law is told was applied
         if ctl_kind == CTL_LQI:
-            u = CK.lqi_step(xh, r, Kx, Cc, x_op, i_index, prm, ls)
+            u = CK.lqi_step(xh, r, u_t, Kx, Cc, x_op, i_index, prm, ls)
         elif ctl_kind == CTL_LQI_FF:
-            u = CK.lqi_ff_step(xh, r, u_a, Kx, Cc, x_op, Nx, x1, i_index, prm, ls)
+            u = CK.lqi_ff_step(xh, r, u_t, Kx, Cc, x_op, Nx, x1, i_index, prm, ls)
         else:
             u = CK.pi_step(xh, r, Cc, i_index, prm, ls)
         sat = ls[CK.Law.SAT] != 0.0
@@ -237,18 +248,20 @@ def _arrays(setup: Setup):
              Tinv=e2, A11=0.0, A12=e1, B1=0.0, c1=0.0, z2=e1, w=e1, rs=np.zeros(EK.N_REDUCED),
              L2=e2, C2=e2, y2=np.zeros(2), innov=np.zeros(2))
     rc[RC_KC] = setup.params_plant.motor.k_c
+    rc[RC_TRACK] = 1.0 if getattr(ctl, "tracks_applied_duty", False) else 0.0
     proj = np.zeros(n, dtype=np.int64)
     if est is None:
         est_kind = EST_NONE
         names = list(plant.model.state_names)
         proj[:] = [names.index(s) for s in lin.state_names]
         xh = np.zeros(n)
-    elif est.kind == "kalman_im":
+    elif getattr(est, "applied_input", False) and getattr(est, "measures_current", False):
         est_kind = EST_MEASURED_CURRENT
         a.update(Ad=_f(est.Ad), Bd=_f(est.Bd), cd=_f(est.cd), L2=_f(est.L2), C2=_f(est.C2))
         xh = _f(est.x).copy()
     elif est.kind in ("kalman", "luenberger5"):
-        est_kind = EST_LINEAR
+        est_kind = (EST_APPLIED_LINEAR if getattr(est, "applied_input", False)
+                    else EST_LINEAR)
         a.update(Ad=_f(est.Ad), Bd=_f(est.Bd), cd=_f(est.cd), Ce=_f(est.C), L=_f(est.L))
         xh = _f(est.x).copy()
     else:

@@ -10,13 +10,15 @@ has ``t_k = k * dt_s`` for k = 0 .. n_steps-1 (``Reference.n_steps``). In every 
                                                   #   one rng.standard_normal() per call)
     u_a   = V_m / (K_c V_b) of m_k (k > 0)        # the duty the drive applied over
                                                   #   [t_{k-1}, t_k]
-    est.predict(u_a); est.update((y_k, i_m,k))    # estimators that predict with the applied
-                                                  #   duty and measure the current (kalman_im)
+    est.predict(u_a)  (k > 0)                     # estimators that predict with the applied
+    est.update((y_k, i_m,k)) or est.update(y_k)   #   duty (kalman, kalman_im); those that
+                                                  #   measure the current (kalman_im) update
+                                                  #   on (y, i_m), the others on y alone
     est.update(m_k.y)                             # the others ("none": skipped)
     x_hat = est.x                                 # ("none": plant.state_as(design labels))
     r_k   = speed_to_output * ref.speed_mps(k)    # output units (omega_m, rad/s)
-    u_k   = ctl.step(x_hat, r_k[, u_a])           # duty, held over [t_k, t_{k+1}); lqi_ff
-                                                  #   also takes the applied duty
+    u_k   = ctl.step(x_hat, r_k[, u_a])           # duty, held over [t_k, t_{k+1}); lqi and
+                                                  #   lqi_ff also take the applied duty
     est.predict(u_k, dt_s)                        # the others ("none": skipped)
     plant.step(u_k, grade_frac=ref.grade_frac(k)) # integrates t_k -> t_{k+1}
 
@@ -52,6 +54,7 @@ def reference_loop(setup: Setup, trace_path, progress) -> RunStats:
     every = max(1, n // 100)
     k_c = setup.params_plant.motor.k_c
     applied = est is not None and getattr(est, "applied_input", False)
+    measures_current = applied and getattr(est, "measures_current", False)
     tracking = getattr(ctl, "tracks_applied_duty", False)
     try:
         for k in range(n):
@@ -62,7 +65,7 @@ def reference_loop(setup: Setup, trace_path, progress) -> RunStats:
             if applied:
                 if k > 0:
                     est.predict(u_a, dt_s)
-                est.update((m.y, m.i_m_a))
+                est.update((m.y, m.i_m_a) if measures_current else m.y)
                 x_hat = est.x
             elif est is not None:
                 est.update(m.y)

@@ -289,14 +289,15 @@ def import_cores() -> None:
 def make_controller(kind: str, lin, params_plant, dt_s: float, design_model: str):
     """The LQI design and the controller object of a run: ``(LqiDesign, controller)``.
 
-    ``lqi``: ``LqiController`` on ``design_lqi(lin)`` (default weighting rule). ``lqi_ff``:
-    ``LqiFfController``, the same design with reference feedforward and tracking anti-windup
-    on the applied duty (feedforward current up to the drive's ``i_max_a``). ``pi``: a
-    ``PiController`` tuned by ``tune_pi`` to the LQI's rise time on the same linear model,
-    fed ``C x_hat``. Both get the drive's motor-current limit of the *plant*
-    (``[-inf, i_max_a]``: drive side only, see below) for their anti-windup: the drive clips
-    the current, a second actuator limit besides the duty. A ROS controller node must build the same
-    objects to reproduce this runner's energies.
+    ``lqi``: ``LqiController`` on ``design_lqi(lin)`` (default weighting rule), the paper's
+    law, with back-calculation anti-windup on the applied duty the engines hand it (no
+    current trip). ``lqi_ff``: ``LqiFfController``, the same design with reference
+    feedforward and tracking anti-windup on the applied duty (feedforward current up to the
+    drive's ``i_max_a``). ``pi``: a ``PiController`` tuned by ``tune_pi`` to the LQI's rise
+    time on the same linear model, fed ``C x_hat``; it gets the drive's motor-current limit
+    of the *plant* (``[-inf, i_max_a]``: drive side only, see below) for its anti-windup:
+    the drive clips the current, a second actuator limit besides the duty. A ROS controller
+    node must build the same objects to reproduce this runner's energies.
     """
     from ibev_controller.lqi import LqiController, design_lqi
     catalogue.accepted("controller", kind, CONTROLLERS)
@@ -307,7 +308,7 @@ def make_controller(kind: str, lin, params_plant, dt_s: float, design_model: str
     # the command from asking for the brake: WLTC 3b distance +0.7 % with the normalised LQI)
     limits = (-math.inf, mp.i_max_a)
     if kind == "lqi":
-        return design, LqiController(design, dt_s=dt_s, i_limits_a=limits)
+        return design, LqiController(design, dt_s=dt_s)
     if kind == "lqi_ff":
         from ibev_controller.lqi import make_lqi_ff
         return design, make_lqi_ff(design, lin, mp.i_max_a, dt_s, p_max_w=mp.p_max_w,

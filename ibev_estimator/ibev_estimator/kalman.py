@@ -68,13 +68,20 @@ def discrete_noise(model: LinearModel, Ad: np.ndarray, dt_s: float, r_ww: float,
 
 
 class StationaryKalman(OutputInjectionEstimator):
-    """Discrete stationary Kalman filter (constant gain from the DARE).
+    """Discrete stationary Kalman filter (constant gain from the DARE), the paper's estimator.
 
     Per-step equations (:func:`ibev_estimator.kernels.linear_predict` and
     :func:`~ibev_estimator.kernels.linear_update`, which the fused loop calls too)::
 
         predict(u):  x = Ad @ x + Bd * u + cd
         update(y):   x = x + L * (y - float(np.dot(C, x)))      # None: no change
+
+    The engines and the estimator node predict it with the duty the drive *applied*
+    (``applied_input``: ``V_m / (K_c V_b)`` of the drive's sample of step k, before the update
+    with ``y_k``), not the command: the drive's current limiter applies less than commanded,
+    and a prediction with the command runs the current estimate far above the limit. It
+    measures ``y`` alone (``measures_current`` False; :class:`MeasuredCurrentKalman` adds the
+    current).
 
     ``L = P^- C^T / (C P^- C^T + R_d)`` with ``P^-`` from the DARE on ``(Ad, C, Q_d, R_d)``
     in the coordinates of :func:`ibev_estimator.base.estimation_basis` (``L = T L_r``).
@@ -86,10 +93,17 @@ class StationaryKalman(OutputInjectionEstimator):
     """
 
     kind = "kalman"
+    #: the update takes ``y`` alone (no motor-current measurement)
+    measures_current = False
 
     def __init__(self, model: LinearModel, dt_s: float, r_ww: float = 0.2,
-                 r_vv: float = 0.2, x0: Optional[Sequence[float]] = None):
+                 r_vv: float = 0.2, x0: Optional[Sequence[float]] = None,
+                 applied_input: bool = True):
         super().__init__(model, dt_s, x0)
+        #: the engines feed :meth:`predict` the applied duty of the drive's sample of step k,
+        #: before :meth:`update` with ``y_k``; False: the command of step k-1 after the update
+        #: of step k-1 (the predict-with-the-command reading, kept for comparison)
+        self.applied_input = bool(applied_input)
         self.r_ww, self.r_vv = float(r_ww), float(r_vv)
         T, self.dropped = estimation_basis(model)
         self.basis = T
@@ -146,6 +160,8 @@ class MeasuredCurrentKalman(OutputInjectionEstimator):
     #: the engines feed :meth:`predict` the applied duty of the drive's sample, before
     #: :meth:`update` of the same sample
     applied_input = True
+    #: the update takes ``(y, i_m)``: the drive's measured motor current besides ``y``
+    measures_current = True
 
     def __init__(self, model: LinearModel, dt_s: float, r_ww: float = 0.2,
                  r_vv: float = 0.2, x0: Optional[Sequence[float]] = None,

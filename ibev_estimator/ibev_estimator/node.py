@@ -16,14 +16,16 @@ the command of the previous step is awaited:
   (a real driver applies the latest command too), then corrected and published.
 
 Kinds that predict with the applied duty (``catalogue.APPLIED_INPUT_ESTIMATORS``:
-``kalman_im``) do not subscribe to ``control/command`` at all; they read the drive's
-``plant/motor`` sample (x = i_m, y = V_m, z = V_b) of the same step instead, exactly as the
-offline reference engine (``ibev_energy.reference_engine``):
+``kalman``, ``kalman_im``) do not subscribe to ``control/command`` at all; they read the
+drive's ``plant/motor`` sample (x = i_m, y = V_m, z = V_b) of the same step instead, exactly
+as the offline reference engine (``ibev_energy.reference_engine``); the update takes
+``(y_k, i_m,k)`` for a core that measures the current (``measures_current``: ``kalman_im``),
+``y_k`` alone otherwise (``kalman``):
 
 * ``sim``: step k needs ``plant/joint_states`` and ``plant/motor`` stamped t_k (buffered by
   stamp); for k > 0 ``predict(u_a, dt_s)`` with ``u_a = V_m / (K_c V_b)`` of that motor
   sample (``ibev_msgs_py.drive.applied_duty``: the duty the drive applied over
-  [t_{k-1}, t_k]), then ``update((y_k, i_m,k))``; at k = 0 the update alone.
+  [t_{k-1}, t_k]), then the update; at k = 0 the update alone.
 * ``realtime``: a joint sample of stamp t is computed as soon as the motor sample of stamp
   t is there too (whichever comes second). It waits for it at most until a joint or motor
   sample of a later stamp arrives; it is then computed with the newest motor sample older
@@ -109,7 +111,8 @@ class EstimatorNodeParams:
                                    hi=1000000, read_only=True)
     k_c: float = param(math.nan, "the drive's voltage ratio K_c (V_m = K_c V_b u_c; the "
                        "vehicle's motor.k_c): the applied duty V_m / (K_c V_b) of plant/motor "
-                       "for kalman_im; NaN: not given (the other kinds do not use it)",
+                       "for kalman and kalman_im; NaN: not given (the other kinds do not use "
+                       "it)",
                        read_only=True)
 
     def __post_init__(self) -> None:
@@ -382,7 +385,7 @@ class EstimatorNode(IbevNode):
             u_a, i_m = sample
             if self.last_stamp is not None:
                 self.core.predict(u_a, self.dt_s)
-            self._correct_publish(stamp, (self.meas.pop(stamp), i_m))
+            self._correct_publish(stamp, self._measurement(self.meas.pop(stamp), i_m))
             self._forget_motor(stamp)
             if self.done.done():
                 return
@@ -391,6 +394,11 @@ class EstimatorNode(IbevNode):
         """Drop the motor samples up to ``stamp`` (consumed), keeping the newest as held."""
         for s in sorted(s for s in self.motor if s <= stamp):
             self.motor_held = self.motor.pop(s)
+
+    def _measurement(self, y: float, i_m_a: float):
+        """What the core's update takes: ``(y, i_m)`` if it measures the motor current
+        (``measures_current``: kalman_im), else ``y`` alone."""
+        return (y, i_m_a) if getattr(self.core, "measures_current", False) else y
 
     def _correct_publish(self, stamp: int, y) -> None:
         self.core.update(y)
@@ -425,7 +433,7 @@ class EstimatorNode(IbevNode):
                 u_a, i_m = self.motor.pop(stamp)
                 if self.k_next > 0:
                     self.core.predict(u_a, self.dt_s)
-                self._correct_publish(stamp, (self.meas.pop(stamp), i_m))
+                self._correct_publish(stamp, self._measurement(self.meas.pop(stamp), i_m))
             else:
                 if self.k_next > 0:
                     prev = stamp - dt_ns

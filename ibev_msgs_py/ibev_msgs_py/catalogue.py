@@ -52,18 +52,20 @@ ESTIMATOR_KINDS: Tuple[str, ...] = ("kalman", "kalman_tv", "kalman_im", "luenber
 RUN_ESTIMATORS: Tuple[str, ...] = ("kalman", "kalman_im", "luenberger4", "luenberger5", "none")
 #: The kinds an estimator node runs (a node always estimates something).
 NODE_ESTIMATORS: Tuple[str, ...] = tuple(k for k in ESTIMATOR_KINDS if k != "none")
-#: Estimators that predict with the duty the drive applied and correct with its measured
-#: current: their node reads ``plant/motor`` of each step and no ``control/command``.
-APPLIED_INPUT_ESTIMATORS: Tuple[str, ...] = ("kalman_im",)
+#: Estimators that predict with the duty the drive applied (``kalman``: the paper's filter on
+#: ``y``; ``kalman_im``: also corrected with the drive's measured current): their node reads
+#: ``plant/motor`` of each step and no ``control/command``.
+APPLIED_INPUT_ESTIMATORS: Tuple[str, ...] = ("kalman", "kalman_im")
 #: Control laws of a run (offline and over ROS) and of the controller node: the paper's LQI
-#: with integral action, the PI baseline, and the LQI with reference feedforward and
+#: with integral action (``ibev_controller.lqi.LqiController``), the PI baseline, and the LQI with reference feedforward and
 #: tracking anti-windup on the applied duty (``ibev_controller.lqi.LqiFfController``).
 CONTROLLERS: Tuple[str, ...] = ("lqi", "pi", "lqi_ff")
 #: Control laws that take the applied duty of the step (``plant/motor``) besides estimate
-#: and reference.
-APPLIED_INPUT_CONTROLLERS: Tuple[str, ...] = ("lqi_ff",)
+#: and reference (their back-calculation anti-windup tracks it).
+APPLIED_INPUT_CONTROLLERS: Tuple[str, ...] = ("lqi", "lqi_ff")
 #: The paper's law and estimator (its LQI structure and weights, no feedforward; the
-#: Kalman filter on the motor speed with the commanded duty): what the reproduction runs.
+#: Kalman filter on the motor speed), with anti-windup on the applied duty and the filter
+#: predicting with it: what the reproduction runs.
 PAPER_CONTROLLER: str = "lqi"
 PAPER_ESTIMATOR: str = "kalman"
 #: The default of a drive-cycle run (``ibev-sim``, ``run_cycle.sh``, sweeps): the law with
