@@ -1,6 +1,10 @@
 """Drive quality of the default drive-cycle law (``lqi_ff`` with ``kalman_im``) against the
-targets a control engineer sets, each shown failing on the paper's law (``lqi`` with
-``kalman``, the estimator predicting with the commanded duty).
+targets a control engineer sets, each shown failing on a counter-example: the paper's law
+(``lqi`` with ``kalman``, both on the applied duty) where it still misses the target, and
+where it meets it (no chatter at the current limit) the same law and filter read without
+the applied duty (``NAIVE``: the filter predicting with the commanded duty, the law freezing
+its integrator on a trip of the *estimated* motor current instead of tracking the applied
+duty), which is how the paper's pair ran before.
 
 Definitions (docs/drive_quality.md): the WLTP band is +-2 km/h / +-1 s around the reference,
 judged in the run itself (the report's ``drive_quality`` block: the compiled kernel; a step is
@@ -25,28 +29,54 @@ from ibev_energy import drive_quality as dq
 
 DEFAULT = ("lqi_ff", "kalman_im")
 PAPER = ("lqi", "kalman")
+#: the paper's pair without the applied duty (module docstring)
+NAIVE = ("lqi", "kalman", "commanded")
 LIMIT_FRAC = 0.98  # "current-limited": within 2 % of the limit (ripple, reversals)
+TRIP_MARGIN_FRAC = 0.02  # NAIVE's trip: 2 % below the current limit
+
+
+def _naive(setup):
+    """``setup`` with the filter predicting with the command and the law freezing on a trip
+    of the estimated current (``[-inf, i_max_a]``), not told the applied duty."""
+    from ibev_controller.lqi import LqiController
+
+    setup.estimator.applied_input = False
+    ctl = LqiController(setup.design, dt_s=setup.dt_s,
+                        i_limits_a=(-math.inf, setup.params_plant.motor.i_max_a),
+                        i_margin_frac=TRIP_MARGIN_FRAC)
+    ctl.tracks_applied_duty = False
+    setup.controller = ctl
+    return setup
 
 
 @functools.lru_cache(maxsize=None)
 def drive(model, cycle, law, tmp="/tmp"):
     """(report, trace columns as arrays, drive-quality block, i_max_a) of one fast run."""
     import tempfile
+    from ibev_energy import fastloop
     from ibev_energy.runner import Scenario, run_scenario
+    from ibev_energy.scenario import build, make_report
     from ibev_energy.trace import read_trace
     from ibev_plant.models import default_params_for
 
-    controller, estimator = law
+    controller, estimator = law[:2]
+    sc = Scenario(model=model, cycle=cycle, controller=controller, estimator=estimator)
     with tempfile.TemporaryDirectory() as d:
         path = f"{d}/trace.csv"
-        res = run_scenario(Scenario(model=model, cycle=cycle, controller=controller,
-                                    estimator=estimator), trace_path=path, engine="fast")
+        if law == NAIVE:
+            setup = _naive(build(sc))
+            energy, stats, _ = fastloop.run_setup(setup, path)
+            report, plant_model = make_report(setup, energy, stats, 0.0, "fast"), \
+                setup.plant_model
+        else:
+            res = run_scenario(sc, trace_path=path, engine="fast")
+            report, plant_model = res.report, res.setup.plant_model
         tr = read_trace(path)
     tr = {k: np.asarray(v, dtype=float) for k, v in tr.items()}
-    params = default_params_for(res.setup.plant_model)
+    params = default_params_for(plant_model)
     i_max = params.motor.i_max_a
-    block = res.report["drive_quality"]
-    return res.report, tr, block, i_max
+    block = report["drive_quality"]
+    return report, tr, block, i_max
 
 
 def reversals_per_s_while_limited(tr, i_max, dt_s):
@@ -74,7 +104,7 @@ def current_ripple_frac(tr, i_max, dt_s, edge_s=0.5):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("law,ok", [(DEFAULT, True), (PAPER, False)])
+@pytest.mark.parametrize("law,ok", [(DEFAULT, True), (PAPER, True), (NAIVE, False)])
 def test_flat_no_chatter_at_the_current_limit(law, ok):
     rep, tr, _, i_max = drive("IMK-1", "flat", law)
     dt = rep["duration_s"] / rep["steps"]

@@ -87,6 +87,9 @@ def _assert_blocks_close(a, b, rel):
     dict(model="IMK-1", estimator="luenberger4", noise=True, seed=2),
     dict(model="SMK-1", estimator="none", controller="pi"),
     dict(model="IMK-2", estimator="kalman"),
+    # the paper's pair: both on the applied duty
+    dict(model="IMK-1", estimator="kalman", controller="lqi", noise=True, seed=4),
+    dict(model="IMK-3", estimator="kalman", controller="lqi"),
     dict(model="IMK-1", estimator="kalman_im", controller="lqi_ff", noise=True, seed=3),
     dict(model="IMK-4", estimator="kalman_im", controller="lqi_ff"),
     dict(model="IMK-3", estimator="none", controller="lqi_ff"),
@@ -180,6 +183,32 @@ def test_trace_writer_checks_widths(tmp_path):
             w.write_row([1.0, 2.0, 3.0])
     tr = read_trace(tmp_path / "a.csv")
     np.testing.assert_array_equal(tr["b_m"], [2.0, 4.0, 6.0])
+
+
+@pytest.mark.parametrize("kind", ["lqi", "lqi_ff"])
+def test_engines_agree_on_the_commanded_duty_readings(kind):
+    """The paper's pair read without the applied duty (the filter predicting with the
+    command, the law not told what was applied): both engines follow the objects' flags."""
+    from ibev_energy.reference_engine import reference_loop
+
+    def setup():
+        s = build(Scenario(model="IMK-1", cycle="flat", estimator="kalman", controller=kind,
+                           noise=True, seed=6))
+        s.estimator.applied_input = False
+        s.controller.tracks_applied_duty = False
+        return s
+
+    ref = reference_loop(setup(), None, None)
+    _, fast, _ = fastloop.run_setup(setup())
+    for f in ("sq_err_kmh2", "max_err_kmh", "saturated_steps", "current_limited_steps",
+              "soc_end"):
+        assert getattr(fast, f) == pytest.approx(getattr(ref, f), rel=1e-9, abs=1e-12), f
+    np.testing.assert_allclose(fast.ee.acc, ref.ee.acc, rtol=1e-9, atol=1e-12)
+    # and it is another run than the one on the applied duty
+    on_applied = run_scenario(Scenario(model="IMK-1", cycle="flat", estimator="kalman",
+                                       controller=kind, noise=True, seed=6), engine="fast")
+    assert on_applied.report["speed_rmse_kmh"] != pytest.approx(
+        math.sqrt(ref.sq_err_kmh2 / ref.steps), rel=1e-9)
 
 
 def test_fast_engine_refuses_what_it_cannot_replay():
