@@ -1,9 +1,10 @@
-"""The applied duty in the loop nodes (``kalman_im``, ``lqi_ff``): which ``plant/motor``
-sample of which step each node uses, over DDS with recording stand-in cores.
+"""The applied duty in the loop nodes (``kalman``, ``kalman_im``, ``lqi``, ``lqi_ff``): which
+``plant/motor`` sample of which step each node uses, over DDS with recording stand-in cores.
 
 * estimator (``kalman_im``), sim: step k waits for ``plant/joint_states`` *and*
   ``plant/motor`` of t_k (not for any command: it does not subscribe to it), then
-  ``predict(V_m / (K_c V_b))`` (k > 0) and ``update((y_k, i_m,k))``;
+  ``predict(V_m / (K_c V_b))`` (k > 0) and ``update((y_k, i_m,k))``; ``kalman`` the same
+  with ``update(y_k)``;
 * estimator, realtime: a sample waits for the motor sample of its stamp only until a later
   sample arrives; then the newest older motor sample stands in (counted);
 * controller (``lqi_ff``), sim: answers step k only with state, reference and motor sample
@@ -43,9 +44,11 @@ def ros_nodes(ros_context):
 
 
 class RecordingFilter:
-    """Stand-in estimator core: records predict / update calls."""
+    """Stand-in estimator core: records predict / update calls (``kalman_im``: it measures
+    the motor current)."""
 
     applied_input = True
+    measures_current = True
 
     def __init__(self, x0):
         self.x = np.zeros(1)
@@ -55,10 +58,16 @@ class RecordingFilter:
         self.calls.append(("predict", u))
 
     def update(self, y):
-        self.calls.append(("update", tuple(y)))
+        self.calls.append(("update", tuple(y) if self.measures_current else y))
 
 
-def estimator_rig(ros_nodes, spin_until, time_mode):
+class RecordingOutputFilter(RecordingFilter):
+    """Stand-in of ``kalman``: predicts with the applied duty, updates on ``y`` alone."""
+
+    measures_current = False
+
+
+def estimator_rig(ros_nodes, spin_until, time_mode, kind="kalman_im"):
     import rclpy
     from geometry_msgs.msg import Vector3Stamped
     from sensor_msgs.msg import JointState
@@ -69,9 +78,10 @@ def estimator_rig(ros_nodes, spin_until, time_mode):
 
     ctx, made = ros_nodes
     cores = []
-    est = EstimatorNode(core_factory=lambda x0: cores.append(RecordingFilter(x0)) or cores[-1],
+    core_class = RecordingFilter if kind == "kalman_im" else RecordingOutputFilter
+    est = EstimatorNode(core_factory=lambda x0: cores.append(core_class(x0)) or cores[-1],
                         state_names=("v_mps",),
-                        params=EstimatorNodeParams(linear_model_path="-", kind="kalman_im",
+                        params=EstimatorNodeParams(linear_model_path="-", kind=kind,
                                                    k_c=K_C, time_mode=time_mode,
                                                    x0_source="zeros",
                                                    expected_subscribers=0), context=ctx)
@@ -113,6 +123,20 @@ def test_sim_estimator_waits_for_the_motor_sample_of_its_step(ros_nodes, spin_un
     send_js(1, 2.0)
     assert core.calls[1:] == [("predict", pytest.approx(0.25, rel=1e-15)),
                               ("update", (2.0, 12.0))]
+    assert est.inputs.rejected == {}
+    ex.shutdown()
+
+
+@pytest.mark.ros
+def test_sim_paper_filter_predicts_with_the_applied_duty_and_updates_on_y(ros_nodes,
+                                                                        spin_until):
+    est, core, send_js, send_m, ex = estimator_rig(ros_nodes, spin_until, "sim", "kalman")
+    send_js(0, 1.0)
+    send_m(0, 0.9, 11.0)
+    assert core.calls == [("update", 1.0)]
+    send_m(1, 0.25, 12.0)
+    send_js(1, 2.0)
+    assert core.calls[1:] == [("predict", pytest.approx(0.25, rel=1e-15)), ("update", 2.0)]
     assert est.inputs.rejected == {}
     ex.shutdown()
 
@@ -259,9 +283,12 @@ def linear_model(tmp_path_factory):
 
 
 @pytest.mark.parametrize("estimator, controller, motor, command, est_kc, ctl_kc", [
-    ("kalman", "lqi", 1, 3, False, False),        # the monitor reads plant/motor
-    ("kalman_im", "lqi", 2, 2, True, False),      # + estimator; it leaves the command
-    ("kalman", "lqi_ff", 2, 3, False, True),      # + controller
+    ("luenberger5", "pi", 1, 3, False, False),    # the monitor reads plant/motor
+    ("kalman", "pi", 2, 2, True, False),          # + estimator; it leaves the command
+    ("luenberger5", "lqi", 2, 3, False, True),    # + controller
+    ("kalman", "lqi", 3, 2, True, True),          # the paper's pair
+    ("kalman_im", "lqi", 3, 2, True, True),
+    ("kalman", "lqi_ff", 3, 2, True, True),
     ("kalman_im", "lqi_ff", 3, 2, True, True),
     ("none", "lqi_ff", 2, 2, False, True),
 ])
@@ -294,15 +321,19 @@ def test_plan_counts_the_motor_subscribers_and_sets_k_c(tmp_path, linear_model, 
 def test_applied_input_kinds_refuse_a_missing_k_c_or_current_limit():
     from ibev_controller.node import ControllerNodeParams
     from ibev_estimator.node import EstimatorNodeParams
-    with pytest.raises(ValueError, match="k_c: nan is not accepted with kind 'kalman_im'"):
-        EstimatorNodeParams(linear_model_path="x.json", kind="kalman_im")
-    EstimatorNodeParams(linear_model_path="x.json", kind="kalman")  # needs none
+    for kind in ("kalman", "kalman_im"):
+        with pytest.raises(ValueError, match=f"k_c: nan is not accepted with kind '{kind}'"):
+            EstimatorNodeParams(linear_model_path="x.json", kind=kind)
+    EstimatorNodeParams(linear_model_path="x.json", kind="luenberger5")  # needs none
     with pytest.raises(ValueError, match="i_max_a: nan is not accepted with controller "
                                          "'lqi_ff'"):
         ControllerNodeParams(linear_model_path="x.json", controller="lqi_ff", k_c=1.0)
     with pytest.raises(ValueError, match="k_c: nan is not accepted"):
         ControllerNodeParams(linear_model_path="x.json", controller="lqi_ff", i_max_a=700.0)
-    ControllerNodeParams(linear_model_path="x.json", controller="lqi")
+    with pytest.raises(ValueError, match="k_c: nan is not accepted with controller 'lqi'"):
+        ControllerNodeParams(linear_model_path="x.json", controller="lqi")
+    ControllerNodeParams(linear_model_path="x.json", controller="lqi", k_c=1.0)  # no i_max_a
+    ControllerNodeParams(linear_model_path="x.json", controller="pi")  # needs none
 
 
 def test_the_catalogue_names_the_cores_that_take_the_applied_duty():
