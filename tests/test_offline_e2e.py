@@ -58,11 +58,13 @@ def test_progress_goes_to_stderr_for_long_runs(tmp_path):
     assert json.loads(res.stdout)["engine"] == "reference"
 
 
-def test_wltc3b_fast_engine_equals_reference_and_plant_books():
-    # Whole WLTC 3b at 100 Hz (180,000 steps), Kalman filter: the fused loop and the
-    # Python loop over the core objects give the same report; E4 is the Plant's own books.
+@pytest.mark.parametrize("controller", ["lqi_ff", "lqi"])
+def test_wltc3b_fast_engine_equals_reference_and_plant_books(controller):
+    # Whole WLTC 3b at 100 Hz (180,000 steps), Kalman filter (with lqi: the paper's pair):
+    # the fused loop and the Python loop over the core objects give the same report; E4 is
+    # the Plant's own books.
     from ibev_energy.runner import Scenario, run_scenario
-    sc = Scenario(model="IMK-1", cycle="wltc3b", estimator="kalman")
+    sc = Scenario(model="IMK-1", cycle="wltc3b", estimator="kalman", controller=controller)
     ref = run_scenario(sc, engine="reference")
     fast = run_scenario(sc, engine="fast")
     assert fast.report["E4_Wh"] * 3600.0 == pytest.approx(ref.setup.plant.energy["E4_J"],
