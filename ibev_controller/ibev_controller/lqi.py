@@ -754,12 +754,15 @@ class LqiController(kernels.LawState):
     u_start : float
         Command of the first step when ``bumpless`` (0: standstill, motor off).
     i_limits_a : (float, float), optional
-        ``(i_min, i_max)`` of the drive's motor-current limiter (A; ``i_min <= 0``). The
-        duty limits are not the only actuator limit: the ibev drive clips the applied
-        voltage to keep the motor current in range, so a long current-limited acceleration
-        (0-60 km/h needs ~700 A) would wind the integrator up without this. ``i_min = -inf``
-        disables the lower condition: the ibev plant's friction brake supplies the braking
-        the regen limit cannot, so freezing there would stop the law asking for the brake.
+        ``(i_min, i_max)`` of the drive's motor-current limiter (A; ``i_min <= 0``), for
+        callers that cannot give the applied duty: only on a step whose ``u_applied`` is
+        NaN does the estimated current at a trip stop the integration (the engines and the
+        node give ``u_a`` and build the law without it). The duty limits are not the only
+        actuator limit: the ibev drive clips the applied voltage to keep the motor current
+        in range, so a long current-limited acceleration (0-60 km/h needs ~700 A) winds the
+        integrator up without either. ``i_min = -inf`` disables the lower condition: the
+        ibev plant's friction brake supplies the braking the regen limit cannot, so freezing
+        there would stop the law asking for the brake.
     i_state : str
         Label of the motor-current state in ``design.state_names`` (default ``i_m_a``).
     i_margin_frac : float

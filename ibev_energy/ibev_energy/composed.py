@@ -52,8 +52,9 @@ def subscribes(node: str, estimator: str, time_mode: str = "sim",
                controller: str = catalogue.DEFAULT_CONTROLLER) -> Sequence[str]:
     """Contract topics ``node`` subscribes to in a run with ``estimator`` and ``controller``.
 
-    The applied-input estimators (``kalman_im``) read ``plant/motor`` instead of
-    ``control/command``; the applied-input laws (``lqi_ff``) read ``plant/motor`` too.
+    The applied-input estimators (``catalogue.APPLIED_INPUT_ESTIMATORS``: ``kalman``,
+    ``kalman_im``) read ``plant/motor`` instead of ``control/command``; the applied-input
+    laws (``APPLIED_INPUT_CONTROLLERS``: ``lqi``, ``lqi_ff``) read ``plant/motor`` too.
     """
     if node == "energy_monitor":
         return MONITOR_TOPICS
