@@ -321,19 +321,26 @@ def test_plan_counts_the_motor_subscribers_and_sets_k_c(tmp_path, linear_model, 
 def test_applied_input_kinds_refuse_a_missing_k_c_or_current_limit():
     from ibev_controller.node import ControllerNodeParams
     from ibev_estimator.node import EstimatorNodeParams
-    for kind in ("kalman", "kalman_im"):
-        with pytest.raises(ValueError, match=f"k_c: nan is not accepted with kind '{kind}'"):
-            EstimatorNodeParams(linear_model_path="x.json", kind=kind)
-    EstimatorNodeParams(linear_model_path="x.json", kind="luenberger5")  # needs none
+    with pytest.raises(ValueError, match="k_c: nan is not accepted with kind 'kalman_im'"):
+        EstimatorNodeParams(linear_model_path="x.json", kind="kalman_im")
+    with pytest.raises(ValueError, match="k_c: -1.0 is not accepted with kind 'kalman'"):
+        EstimatorNodeParams(linear_model_path="x.json", kind="kalman", k_c=-1.0)
+    assert EstimatorNodeParams(linear_model_path="x.json", kind="kalman", k_c=1.0).applied_input
+    # kalman without k_c: a drive that reports no applied duty; it predicts with the command
+    assert not EstimatorNodeParams(linear_model_path="x.json", kind="kalman").applied_input
+    assert not EstimatorNodeParams(linear_model_path="x.json", kind="luenberger5").applied_input
     with pytest.raises(ValueError, match="i_max_a: nan is not accepted with controller "
                                          "'lqi_ff'"):
         ControllerNodeParams(linear_model_path="x.json", controller="lqi_ff", k_c=1.0)
     with pytest.raises(ValueError, match="k_c: nan is not accepted"):
         ControllerNodeParams(linear_model_path="x.json", controller="lqi_ff", i_max_a=700.0)
-    with pytest.raises(ValueError, match="k_c: nan is not accepted with controller 'lqi'"):
-        ControllerNodeParams(linear_model_path="x.json", controller="lqi")
-    ControllerNodeParams(linear_model_path="x.json", controller="lqi", k_c=1.0)  # no i_max_a
-    ControllerNodeParams(linear_model_path="x.json", controller="pi")  # needs none
+    with pytest.raises(ValueError, match="k_c: -1.0 is not accepted with controller 'lqi'"):
+        ControllerNodeParams(linear_model_path="x.json", controller="lqi", k_c=-1.0)
+    assert ControllerNodeParams(linear_model_path="x.json", controller="lqi",
+                                k_c=1.0).applied_input  # no i_max_a needed
+    # lqi without k_c: a drive that reports no applied duty
+    assert not ControllerNodeParams(linear_model_path="x.json", controller="lqi").applied_input
+    assert not ControllerNodeParams(linear_model_path="x.json", controller="pi").applied_input
 
 
 def test_the_catalogue_names_the_cores_that_take_the_applied_duty():

@@ -31,8 +31,10 @@ reference *and* motor sample of that stamp. In
 ``realtime`` the wait for the motor sample is bounded: when a state, reference or motor
 sample of a later stamp arrives first, the step is answered with the newest older motor
 sample (NaN if none came yet), counted as ``stand_in`` in the ``IBEV_INPUTS`` line.
-Parameters they need: ``k_c`` (the drive's voltage ratio), required; for ``lqi_ff`` also
-``i_max_a`` (the feedforward's current limit), required; ``standstill_mps`` (the hold) defaults to the
+Parameters they need: ``k_c`` (the drive's voltage ratio); for ``lqi_ff`` also ``i_max_a``
+(the feedforward's current limit), both required there. ``lqi`` without ``k_c`` (NaN) reads
+no ``plant/motor`` (a driver that does not report it) and runs without the applied duty, on
+the estimated-current trip with ``i_max_a``; ``standstill_mps`` (the hold) defaults to the
 runner's ``ibev_controller.lqi.STANDSTILL_MPS``.
 
 No state, no command: the controller never commands without a state for the stamp. When
@@ -85,13 +87,14 @@ class ControllerNodeParams:
                            "anti-windup (A, <= 0); NaN: none (the runner: none, the friction "
                            "brake takes over)", read_only=True)
     i_max_a: float = param(math.nan, "drive motor-current limit (A, > 0): pi's anti-windup "
-                           "trip; lqi_ff: required, the most current its feedforward asks "
-                           "for; lqi: unused (it tracks the applied duty); NaN: none",
+                           "trip, and lqi's without k_c; lqi_ff: required, the most current "
+                           "its feedforward asks for; NaN: none",
                            read_only=True)
     k_c: float = param(math.nan, "the drive's voltage ratio K_c (V_m = K_c V_b u_c; the "
                        "vehicle's motor.k_c): the applied duty V_m / (K_c V_b) of plant/motor "
-                       "for lqi and lqi_ff (required there); NaN: not given (pi does not "
-                       "use it)", read_only=True)
+                       "for lqi and lqi_ff (required for lqi_ff); NaN: not given (lqi then "
+                       "reads no plant/motor and freezes on the estimated-current trip with "
+                       "i_max_a; pi does not use it)", read_only=True)
     p_max_w: float = param(math.nan, "lqi_ff: the drive's motoring shaft-power limit (W, the "
                            "vehicle's motor.p_max_w): above base speed its feedforward asks "
                            "for at most p_max_w / (k_e omega_m); NaN: no power limit",
@@ -127,8 +130,7 @@ class ControllerNodeParams:
         if not self.u_min < self.u_max:
             raise ValueError(f"u_min, u_max: [{self.u_min}, {self.u_max}], accepted u_min < u_max")
         parse_floats(self.q_diag)
-        if self.applied_input:
-            # lqi_ff's feedforward asks for up to i_max_a; both take the applied duty (k_c)
+        if self.applied_input:  # lqi_ff's feedforward also asks for up to i_max_a
             for name in (("i_max_a", "k_c") if self.controller == "lqi_ff" else ("k_c",)):
                 v = getattr(self, name)
                 if not (v > 0 and math.isfinite(v)):
@@ -137,8 +139,12 @@ class ControllerNodeParams:
 
     @property
     def applied_input(self) -> bool:
-        """True for laws that take the applied duty of ``plant/motor``."""
-        return self.controller in catalogue.APPLIED_INPUT_CONTROLLERS
+        """True for laws that take the applied duty of ``plant/motor``: ``lqi_ff``, and
+        ``lqi`` when ``k_c`` is given (NaN: the drive reports no applied duty; ``lqi`` then
+        runs without it, on the estimated-current trip with ``i_max_a``)."""
+        if self.controller not in catalogue.APPLIED_INPUT_CONTROLLERS:
+            return False
+        return self.controller == "lqi_ff" or math.isfinite(self.k_c)
 
     @property
     def dt_ns(self) -> int:
@@ -172,8 +178,14 @@ def make_core(p: ControllerNodeParams, lin: LinearModel):
     limits = None
     if not math.isnan(p.i_max_a):
         limits = (-math.inf if math.isnan(p.i_min_a) else p.i_min_a, p.i_max_a)
-    if p.controller == "lqi":  # anti-windup on the applied duty: no current trip
-        return LqiController(design, u_min=p.u_min, u_max=p.u_max, dt_s=dt_s)
+    if p.controller == "lqi":
+        if p.applied_input:  # anti-windup on the applied duty: no current trip
+            return LqiController(design, u_min=p.u_min, u_max=p.u_max, dt_s=dt_s)
+        # no applied duty known (k_c NaN): the trip on the estimated current, if given
+        core = LqiController(design, u_min=p.u_min, u_max=p.u_max, dt_s=dt_s,
+                             i_limits_a=limits)
+        core.tracks_applied_duty = False
+        return core
     from ibev_controller.pi import PiController, tune_pi
     gains = tune_pi(design, lin.A, lin.B)
     kw = {}

@@ -34,7 +34,9 @@ as the offline reference engine (``ibev_energy.reference_engine``); the update t
   has come at all.
 
 ``k_c`` (the drive's voltage ratio, the vehicle's ``motor.k_c``) is a parameter: required
-(finite, > 0) for these kinds, unused by the others.
+(finite, > 0) for ``kalman_im``; for ``kalman`` NaN means the drive reports no applied duty
+(a driver without ``plant/motor``), and it then predicts with ``control/command`` as the
+other kinds; unused by those.
 
 ``x0`` (``x0_source``): ``plant_state`` takes the true state of the first ``plant/state``
 sample projected onto the design labels (what the offline runner does; simulation only),
@@ -111,8 +113,9 @@ class EstimatorNodeParams:
                                    hi=1000000, read_only=True)
     k_c: float = param(math.nan, "the drive's voltage ratio K_c (V_m = K_c V_b u_c; the "
                        "vehicle's motor.k_c): the applied duty V_m / (K_c V_b) of plant/motor "
-                       "for kalman and kalman_im; NaN: not given (the other kinds do not use "
-                       "it)",
+                       "for kalman and kalman_im (required for kalman_im); NaN: not given "
+                       "(kalman then predicts with control/command; the other kinds do not "
+                       "use it)",
                        read_only=True)
 
     def __post_init__(self) -> None:
@@ -126,8 +129,12 @@ class EstimatorNodeParams:
 
     @property
     def applied_input(self) -> bool:
-        """True for kinds that predict with the applied duty of ``plant/motor``."""
-        return self.kind in catalogue.APPLIED_INPUT_ESTIMATORS
+        """True for kinds that predict with the applied duty of ``plant/motor``:
+        ``kalman_im``, and ``kalman`` when ``k_c`` is given (NaN: the drive reports no
+        applied duty; ``kalman`` then predicts with ``control/command``)."""
+        if self.kind not in catalogue.APPLIED_INPUT_ESTIMATORS:
+            return False
+        return self.kind == "kalman_im" or math.isfinite(self.k_c)
 
     @property
     def dt_ns(self) -> int:
@@ -145,6 +152,8 @@ def make_core(p: EstimatorNodeParams, lin: LinearModel, x0=None):
     """The pure core: ``make_estimator(kind, lin, dt_s, r_ww, r_vv, x0)``."""
     from ibev_estimator import make_estimator
     core = make_estimator(p.kind, lin, p.dt_ns * 1e-9, r_ww=p.r_ww, r_vv=p.r_vv, x0=x0)
+    if p.kind in catalogue.APPLIED_INPUT_ESTIMATORS and not p.applied_input:
+        core.applied_input = False  # kalman without k_c: predicts with the command
     if bool(getattr(core, "applied_input", False)) != p.applied_input:
         raise ValueError(f"kind: {p.kind!r}: the core's applied_input disagrees with "
                          "ibev_msgs_py.catalogue.APPLIED_INPUT_ESTIMATORS")
