@@ -16,14 +16,16 @@ the command of the previous step is awaited:
   (a real driver applies the latest command too), then corrected and published.
 
 Kinds that predict with the applied duty (``catalogue.APPLIED_INPUT_ESTIMATORS``:
-``kalman_im``) do not subscribe to ``control/command`` at all; they read the drive's
-``plant/motor`` sample (x = i_m, y = V_m, z = V_b) of the same step instead, exactly as the
-offline reference engine (``ibev_energy.reference_engine``):
+``kalman``, ``kalman_im``) do not subscribe to ``control/command`` at all; they read the
+drive's ``plant/motor`` sample (x = i_m, y = V_m, z = V_b) of the same step instead, exactly
+as the offline reference engine (``ibev_energy.reference_engine``); the update takes
+``(y_k, i_m,k)`` for a core that measures the current (``measures_current``: ``kalman_im``),
+``y_k`` alone otherwise (``kalman``):
 
 * ``sim``: step k needs ``plant/joint_states`` and ``plant/motor`` stamped t_k (buffered by
   stamp); for k > 0 ``predict(u_a, dt_s)`` with ``u_a = V_m / (K_c V_b)`` of that motor
   sample (``ibev_msgs_py.drive.applied_duty``: the duty the drive applied over
-  [t_{k-1}, t_k]), then ``update((y_k, i_m,k))``; at k = 0 the update alone.
+  [t_{k-1}, t_k]), then the update; at k = 0 the update alone.
 * ``realtime``: a joint sample of stamp t is computed as soon as the motor sample of stamp
   t is there too (whichever comes second). It waits for it at most until a joint or motor
   sample of a later stamp arrives; it is then computed with the newest motor sample older
@@ -32,7 +34,9 @@ offline reference engine (``ibev_energy.reference_engine``):
   has come at all.
 
 ``k_c`` (the drive's voltage ratio, the vehicle's ``motor.k_c``) is a parameter: required
-(finite, > 0) for these kinds, unused by the others.
+(finite, > 0) for ``kalman_im``; for ``kalman`` NaN means the drive reports no applied duty
+(a driver without ``plant/motor``), and it then predicts with ``control/command`` as the
+other kinds; unused by those.
 
 ``x0`` (``x0_source``): ``plant_state`` takes the true state of the first ``plant/state``
 sample projected onto the design labels (what the offline runner does; simulation only),
@@ -109,7 +113,9 @@ class EstimatorNodeParams:
                                    hi=1000000, read_only=True)
     k_c: float = param(math.nan, "the drive's voltage ratio K_c (V_m = K_c V_b u_c; the "
                        "vehicle's motor.k_c): the applied duty V_m / (K_c V_b) of plant/motor "
-                       "for kalman_im; NaN: not given (the other kinds do not use it)",
+                       "for kalman and kalman_im (required for kalman_im); NaN: not given "
+                       "(kalman then predicts with control/command; the other kinds do not "
+                       "use it)",
                        read_only=True)
 
     def __post_init__(self) -> None:
@@ -123,8 +129,12 @@ class EstimatorNodeParams:
 
     @property
     def applied_input(self) -> bool:
-        """True for kinds that predict with the applied duty of ``plant/motor``."""
-        return self.kind in catalogue.APPLIED_INPUT_ESTIMATORS
+        """True for kinds that predict with the applied duty of ``plant/motor``:
+        ``kalman_im``, and ``kalman`` when ``k_c`` is given (NaN: the drive reports no
+        applied duty; ``kalman`` then predicts with ``control/command``)."""
+        if self.kind not in catalogue.APPLIED_INPUT_ESTIMATORS:
+            return False
+        return self.kind == "kalman_im" or math.isfinite(self.k_c)
 
     @property
     def dt_ns(self) -> int:
@@ -142,6 +152,8 @@ def make_core(p: EstimatorNodeParams, lin: LinearModel, x0=None):
     """The pure core: ``make_estimator(kind, lin, dt_s, r_ww, r_vv, x0)``."""
     from ibev_estimator import make_estimator
     core = make_estimator(p.kind, lin, p.dt_ns * 1e-9, r_ww=p.r_ww, r_vv=p.r_vv, x0=x0)
+    if p.kind in catalogue.APPLIED_INPUT_ESTIMATORS and not p.applied_input:
+        core.applied_input = False  # kalman without k_c: predicts with the command
     if bool(getattr(core, "applied_input", False)) != p.applied_input:
         raise ValueError(f"kind: {p.kind!r}: the core's applied_input disagrees with "
                          "ibev_msgs_py.catalogue.APPLIED_INPUT_ESTIMATORS")
@@ -382,7 +394,7 @@ class EstimatorNode(IbevNode):
             u_a, i_m = sample
             if self.last_stamp is not None:
                 self.core.predict(u_a, self.dt_s)
-            self._correct_publish(stamp, (self.meas.pop(stamp), i_m))
+            self._correct_publish(stamp, self._measurement(self.meas.pop(stamp), i_m))
             self._forget_motor(stamp)
             if self.done.done():
                 return
@@ -391,6 +403,11 @@ class EstimatorNode(IbevNode):
         """Drop the motor samples up to ``stamp`` (consumed), keeping the newest as held."""
         for s in sorted(s for s in self.motor if s <= stamp):
             self.motor_held = self.motor.pop(s)
+
+    def _measurement(self, y: float, i_m_a: float):
+        """What the core's update takes: ``(y, i_m)`` if it measures the motor current
+        (``measures_current``: kalman_im), else ``y`` alone."""
+        return (y, i_m_a) if getattr(self.core, "measures_current", False) else y
 
     def _correct_publish(self, stamp: int, y) -> None:
         self.core.update(y)
@@ -425,7 +442,7 @@ class EstimatorNode(IbevNode):
                 u_a, i_m = self.motor.pop(stamp)
                 if self.k_next > 0:
                     self.core.predict(u_a, self.dt_s)
-                self._correct_publish(stamp, (self.meas.pop(stamp), i_m))
+                self._correct_publish(stamp, self._measurement(self.meas.pop(stamp), i_m))
             else:
                 if self.k_next > 0:
                     prev = stamp - dt_ns
