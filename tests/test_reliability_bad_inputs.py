@@ -1,7 +1,8 @@
 """Reliability: bad messages to every subscriber are rejected and counted.
 
-The whole loop (profile, plant, estimator, controller, energy_monitor; IMK-1, Kalman, LQI,
-a 2 s uphill cycle with a grade, 200 steps) runs in one process, once clean and once with
+The whole loop (profile, plant, estimator, controller, energy_monitor; IMK-1, the
+Luenberger observer and the PI law, which read the command, a 2 s uphill cycle with a grade,
+200 steps) runs in one process, once clean and once with
 an injector node that publishes, on every topic a node subscribes to, every bad kind that
 applies: NaN, inf, huge values, wrong array lengths, unknown joints / missing labels,
 off-grid, stale (before the origin) and duplicated stamps. The third run (without the
@@ -68,7 +69,8 @@ PROFILE, PLANT, ESTIMATOR, CONTROLLER, MONITOR = ("/profile", "/plant", "/estima
                                                   "/controller", "/energy_monitor")
 LOOP_NODES = (PROFILE, PLANT, ESTIMATOR, CONTROLLER)
 
-#: Who subscribes to what once the loop runs (sim mode, Kalman, a cycle with a grade).
+#: Who subscribes to what once the loop runs (sim mode, luenberger5 + pi, a cycle with a
+#: grade).
 #: ``plant/state``: the estimator listens only until it took x0 (the pre-start burst).
 SUBSCRIBERS = {
     C.CLOCK: (PROFILE, MONITOR),
@@ -446,10 +448,12 @@ def run_loop(base: Path, mode: str):
     run_dir = base / mode
     run_dir.mkdir()
     monitor = mode != "ahead"
-    facts = composed.plan("IMK-1", str(base / "uphill.csv"), "kalman", RATE_HZ, False, 0,
+    # a pair that reads control/command (the paper's pair and the default read plant/motor):
+    # every loop topic then has a node subscriber to inject into
+    facts = composed.plan("IMK-1", str(base / "uphill.csv"), "luenberger5", RATE_HZ, False, 0,
                           base / "linear_model.json", run_dir,
                           defaults=ROOT / "config" / "run_defaults.yaml", monitor=monitor,
-                          controller="lqi")
+                          controller="pi")
     doc = yaml.safe_load((run_dir / "params.yaml").read_text())
     blocks = {key.split("/")[-1]: dict(v["ros__parameters"]) for key, v in doc.items()}
     if mode != "clean":
