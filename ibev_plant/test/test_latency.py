@@ -109,17 +109,19 @@ def test_a_command_after_the_next_sample_is_due_is_missed():
 
 def test_missed_is_judged_on_the_grid_not_on_the_publish_time():
     """Sample 3 goes out 5 ms late and is answered 6 ms later: latency 6 ms < dt, yet
-    the answer comes 1 ms after sample 4 was due (missed); sample 4 itself goes out
+    the answer comes 1 ms after sample 4 was due on the grid (missed); sample 4 goes out
     on time, so the plant did integrate step 3 without its answer (stale)."""
     lateness = [0] * 10
     lateness[3] = 5 * MS
     s = _run([2 * MS] * 3 + [6 * MS] + [2 * MS] * 6, lateness_ns=lateness)
     assert s["missed"] == 1 and s["stale_steps"] == 1
     assert s["max_ms"] == 6.0  # the latency is from its own publish time
-    assert s["publish_lag_max_ms"] == 5.0
+    assert s["tick_late_max_ms"] == 5.0 and s["lost_periods"] == 0
+    assert s["first_missed_step"] == s["last_missed_step"] == 3
     # counter-example: the same latencies with sample 3 on time miss nothing
     on_time = _run([2 * MS] * 3 + [6 * MS] + [2 * MS] * 6)
-    assert on_time["missed"] == 0 and on_time["publish_lag_max_ms"] == 0.0
+    assert on_time["missed"] == 0 and on_time["tick_late_max_ms"] == 0.0
+    assert on_time["first_missed_step"] is None
 
 
 def test_a_step_never_answered_is_missed_unless_the_run_ended_before_its_deadline():
@@ -150,24 +152,49 @@ def test_period_jitter_of_alternating_periods():
     s = _run([MS] * 101, lateness_ns=lateness)
     assert _bound_ok(s["period_jitter_ms"] * MS, 500 * US)
     assert s["period_jitter_max_ms"] == 0.5
-    assert _bound_ok(s["publish_lag_p99_ms"] * MS, 500 * US)
+    assert _bound_ok(s["tick_late_p99_ms"] * MS, 500 * US)
     # counter-example: a regular grid has (almost) no jitter
     regular = _run([MS] * 101)
     assert regular["period_jitter_ms"] == 0.0 and regular["period_jitter_max_ms"] == 0.0
     assert not _bound_ok(regular["period_jitter_ms"] * MS, 500 * US)
 
 
-def test_a_lost_period_shows_as_lag_and_misses_what_follows():
-    """The plant's timer skips a tick at step 5: samples 5.. go out one period late, so
-    each answer, 2 ms after its sample, comes after the next sample was due on the grid."""
+def test_a_lost_period_moves_the_deadlines_with_the_timer():
+    """The plant's timer skips a grid point at step 5 (a tick more than a period late):
+    samples 5.. go out one period late, on the grid, and each answer, 2 ms after its
+    sample, is in before the next tick: nothing missed, one lost period."""
     lateness = [0] * 5 + [DT] * 5
     s = _run([2 * MS] * 10, lateness_ns=lateness)
-    assert s["publish_lag_max_ms"] == 10.0 and s["missed"] == 5
-    assert s["stale_steps"] == 0  # each answer is in before the (late) next sample
-    assert s["period_jitter_max_ms"] == 10.0
+    assert s["lost_periods"] == 1 and s["missed"] == 0 and s["stale_steps"] == 0
+    assert s["period_jitter_max_ms"] == 10.0 and s["tick_late_max_ms"] == 0.0
     assert _bound_ok(s["p99_ms"] * MS, 2 * MS)
-    # counter-example: without the lost tick nothing is missed
-    assert _run([2 * MS] * 10)["missed"] == 0
+    # counter-example: ticks late by less than a period keep the grid's deadlines, and
+    # the same answers come after them
+    half = _run([6 * MS] * 10, lateness_ns=[0] * 5 + [DT // 2] * 5)
+    assert half["lost_periods"] == 0 and half["missed"] == 5
+    assert (half["first_missed_step"], half["last_missed_step"]) == (5, 9)
+
+
+def test_start_up_misses_are_told_apart():
+    """Steps 0 and 1 answered late (start-up), the rest in time; settle_steps 3."""
+    rec = LatencyRecorder(DT, origin_ns=0, settle_steps=3)
+    for k in range(10):
+        rec.sample_published(k, k * DT)
+        rec.command_taken(k, k * DT + (15 * MS if k < 2 else MS))
+    rec.finish(10 * DT)
+    s = rec.summary()
+    assert s["missed"] == 2 and s["missed_settled"] == 0
+    assert (s["first_missed_step"], s["last_missed_step"]) == (0, 1)
+    assert s["max_ms"] == 15.0 and s["max_settled_ms"] == 1.0
+    assert _bound_ok(s["p99_settled_ms"] * MS, MS)
+    # counter-example: a late answer after start-up counts in the settled figures too
+    rec2 = LatencyRecorder(DT, origin_ns=0, settle_steps=3)
+    for k in range(10):
+        rec2.sample_published(k, k * DT)
+        rec2.command_taken(k, k * DT + (15 * MS if k == 5 else MS))
+    rec2.finish(10 * DT)
+    s2 = rec2.summary()
+    assert s2["missed_settled"] == 1 and s2["max_settled_ms"] == 15.0
 
 
 def test_origin_defaults_to_sample_0_and_an_explicit_one_counts_from_there():
@@ -228,13 +255,15 @@ def test_bad_inputs_name_the_value_and_what_is_accepted():
         LatencyRecorder(0)
     with pytest.raises(ValueError, match="window_steps: 1; accepted an integer >= 2"):
         LatencyRecorder(DT, window_steps=1)
+    with pytest.raises(ValueError, match="settle_steps: -1; accepted an integer >= 0"):
+        LatencyRecorder(DT, settle_steps=-1)
     rec = LatencyRecorder(DT)
-    rec.sample_published(3, 0)
-    with pytest.raises(ValueError, match="step 3 after step 3; accepted a step after"):
-        rec.sample_published(3, DT)
-    with pytest.raises(ValueError, match="step 4 is ahead of the newest published sample "
-                       r"\(step 3\)"):
-        rec.command_taken(4, DT)
+    rec.sample_published(0, 0)
+    with pytest.raises(ValueError, match=r"step 2 after step 0; accepted step 1 \(the next\)"):
+        rec.sample_published(2, DT)
+    with pytest.raises(ValueError, match="step 1 is ahead of the newest published sample "
+                       r"\(step 0\)"):
+        rec.command_taken(1, DT)
 
 
 class _ListRecorder(LatencyRecorder):
