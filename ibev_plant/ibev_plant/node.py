@@ -37,6 +37,13 @@ valid command (whatever its stamp), publishes ``plant/energy``, then the samples
 next step stamped ``t_0 + k * dt_ns`` (sample times on the step grid). No ``clock``. (sim:
 ``plant/start`` carries 0 before step 0.)
 
+Latency (realtime only; :mod:`ibev_plant.latency`): the steady-clock time just before each
+step's ``plant/joint_states`` is published and the time each valid command is taken (it
+answers the sample whose stamp it carries) feed a constant-memory recorder; at the end of
+the cycle the plant prints ONE stdout line ``IBEV_LATENCY {json}`` (p50/p99/max latency,
+missed periods, period jitter; the same without the first :data:`LATENCY_SETTLE_S`;
+``benchmarks/ros_realtime.py`` reads it from run.log).
+
 Input validation (both modes; :mod:`ibev_msgs_py.validate`): a command with NaN, inf, a
 value out of bounds or outside ``[u_min, u_max]``, and any input with a bad stamp (off the
 grid, stale, duplicated, out of order or ahead of the current step) is rejected and counted
@@ -80,10 +87,14 @@ from ibev_msgs_py.validate import Rejected, decode
 from ibev_msgs_py.ros import (IbevNode, TIME_MODES, matched_pubs, matched_subs,
                               param, run_nodes, validate_fields)
 from ibev_plant.integrate import COAST_U_C
+from ibev_plant.latency import LatencyRecorder, format_line
 
 CHEMISTRIES = ("auto",) + catalogue.BATTERY_KINDS
 #: Exit status of the ``plant`` console script when the watchdog ended a sim run.
 WATCHDOG_EXIT_STATUS = 3
+#: Start-up left out of the latency line's ``*_settled`` figures (s of steps): the other
+#: nodes' first callbacks (imports, compiled kernels loaded) answer late once.
+LATENCY_SETTLE_S = 1.0
 #: Topics the plant publishes, in the order of one step.
 SAMPLE_TOPICS = (contract.JOINT_STATES, contract.BATTERY, contract.MOTOR,
                  contract.VEHICLE_SPEED, contract.PLANT_STATE)
@@ -308,6 +319,7 @@ class PlantNode(IbevNode):
         self.ack_wait_s = 0.0  # total wall time held
         self.ack_wait_max_s = 0.0  # longest hold
         self.flow_dropped: Optional[str] = None  # why flow control was dropped (None: it is not)
+        self.latency: Optional[LatencyRecorder] = None  # realtime: made at the start
         self.pub_clock = self.pub(Clock, contract.CLOCK) if p.time_mode == "sim" else None
         self.pub_start = self.pub(Header, contract.PLANT_START)  # latched: late joiners too
         self.pubs = {name: self.pub(t, name) for name, t in (
@@ -401,7 +413,7 @@ class PlantNode(IbevNode):
         newest = self.inputs.newest(contract.COMMAND)
         consumed = self.k - 1 if p.time_mode == "sim" else (-1 if newest is None else newest)
         try:
-            self.inputs.step(contract.COMMAND, stamp, consumed_k=consumed, horizon_k=self.k)
+            k = self.inputs.step(contract.COMMAND, stamp, consumed_k=consumed, horizon_k=self.k)
         except Rejected as rej:
             self.stale += 1
             if u is not None:
@@ -412,6 +424,8 @@ class PlantNode(IbevNode):
         if p.time_mode == "realtime":
             if u is not None:
                 self.u_valid = u
+                if self.latency is not None:
+                    self.latency.command_taken(k, time.monotonic_ns())
             return
         self.pending_u = self.u_valid if u is None else u
         self._try_advance()
@@ -443,10 +457,16 @@ class PlantNode(IbevNode):
             self._publish_step(0)
         else:
             self.t0_ns = self.get_clock().now().nanoseconds
+            # the grid of the latency figures: t_0 on the steady clock
+            self.latency = LatencyRecorder(
+                self.dt_ns, origin_ns=time.monotonic_ns(),
+                settle_steps=int(round(LATENCY_SETTLE_S * 1e9 / self.dt_ns)))
+            # the timer first: its ticks keep to t_0 + k * dt, however long step 0 takes
+            # (no tick runs before this callback returns)
+            self.create_timer(self.dt_ns * 1e-9, self.guard(self._on_tick))
             # the start protocol: t_0 goes out (latched) before the first sample
             self.pub_start.publish(convert.start_to_msg(self.t0_ns))
             self._publish_step(0)
-            self.create_timer(self.dt_ns * 1e-9, self.guard(self._on_tick))
 
     def _publish_step(self, k: int) -> None:
         """Publish step k: what the lock-step waits for first (``plant/joint_states`` for
@@ -457,6 +477,8 @@ class PlantNode(IbevNode):
         msgs = sample_msgs(stamp, self.core.measure(), self.output_kind, self.capacity_ah,
                            self.state_labels, self._true_state, outs=self._outs)
         name, msg = next(msgs)  # plant/joint_states
+        if self.latency is not None:
+            self.latency.sample_published(k, time.monotonic_ns())
         self.pubs[name].publish(msg)
         if self.pub_clock is not None:
             self.pub_clock.publish(convert.clock_to_msg(stamp, out=self._outs[contract.CLOCK]))
@@ -517,6 +539,11 @@ class PlantNode(IbevNode):
         self._publish_step(self.k + 1)
 
     def _end(self) -> None:
+        if self.latency is not None:
+            self.latency.finish(time.monotonic_ns())
+            print(format_line(dict(node=self.get_fully_qualified_name(),
+                                   rate_hz=self.params.rate_hz, **self.latency.summary())),
+                  flush=True)
         self.get_logger().info(f"end after step {self.k}: {self.rejected} command(s) rejected, "
                                f"{self.stale} stale")
         if self.ack_window:
