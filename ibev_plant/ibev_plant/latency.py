@@ -32,7 +32,7 @@ period jitter
     the sample period is (a lost period counts as a deviation of one period).
 tick lateness
     ``t_pub(k)`` minus the grid point at or before it: how long after its tick was due the
-    sample went out (wake-up and scheduling delay; p99 and max).
+    sample went out (wake-up and scheduling delay; p50, p99 and max).
 lost_periods
     Grid periods without a sample: the grid point of the newest sample minus its step.
 
@@ -46,12 +46,21 @@ that edge).
 from __future__ import annotations
 
 import bisect
+import functools
 import json
 import math
-from typing import Any, Dict, Iterable, List, Optional
+from typing import Any, Dict, Iterable, List, Optional, Tuple
 
 #: Prefix of the plant's one stdout line with its latency summary (realtime mode).
 LATENCY_PREFIX = "IBEV_LATENCY "
+
+
+@functools.lru_cache(maxsize=16)
+def _edges(lo_ns: int, hi_ns: int, bins_per_decade: int) -> Tuple[int, ...]:
+    """Bin edges (ns) of :class:`LogHistogram`: bin b holds ``[edges[b-1], edges[b])``."""
+    n = int(math.ceil(math.log10(hi_ns / lo_ns) * bins_per_decade - 1e-9))
+    return tuple(sorted({int(math.ceil(lo_ns * 10.0 ** (j / bins_per_decade)))
+                         for j in range(n)} | {lo_ns, hi_ns}))
 
 
 class LogHistogram:
@@ -74,12 +83,8 @@ class LogHistogram:
             raise ValueError(f"lo_ns, hi_ns: ({lo_ns}, {hi_ns}); accepted 0 < lo_ns < hi_ns")
         if int(bins_per_decade) < 1:
             raise ValueError(f"bins_per_decade: {bins_per_decade}; accepted an integer >= 1")
-        decades = math.log10(int(hi_ns) / int(lo_ns))
-        n = int(math.ceil(decades * int(bins_per_decade) - 1e-9))
-        edges = sorted({int(math.ceil(int(lo_ns) * 10.0 ** (j / int(bins_per_decade))))
-                        for j in range(n)} | {int(lo_ns), int(hi_ns)})
-        self.edges: List[int] = edges  # bin b holds [edges[b-1], edges[b])
-        self.counts: List[int] = [0] * (len(edges) + 1)
+        self.edges = _edges(int(lo_ns), int(hi_ns), int(bins_per_decade))
+        self.counts: List[int] = [0] * (len(self.edges) + 1)
         self.count = 0
         self.max_ns: Optional[int] = None
 
@@ -125,8 +130,8 @@ class LatencyRecorder:
     dt_ns : int
         Nominal period (ns), > 0.
     origin_ns : int, optional
-        Steady-clock time of grid point 0 (the plant's timer started there); default the
-        publish time of sample 0.
+        Steady-clock time of grid point 0 (the plant's timer started there; or set later
+        with :meth:`start`); default the publish time of sample 0.
     window_steps : int
         Publish times kept (the newest steps): a command for an older step is ``untimed``.
     settle_steps : int
@@ -165,6 +170,13 @@ class LatencyRecorder:
         self._missed_lo: Optional[int] = None  # first and last step known missed
         self._missed_hi: Optional[int] = None
         self.finished_ns: Optional[int] = None
+
+    def start(self, origin_ns: int) -> None:
+        """Grid point 0 is at ``origin_ns`` (before the first sample)."""
+        if self.last_k >= 0:
+            raise ValueError(f"start: origin {origin_ns} ns after step {self.last_k} was "
+                             "published; accepted only before the first sample")
+        self.origin_ns = int(origin_ns)
 
     def _slot(self, t_ns: int) -> int:
         """Grid point at or before ``t_ns``."""
@@ -280,6 +292,7 @@ class LatencyRecorder:
             "lost_periods": max(0, self.last_slot - self.last_k),
             "period_jitter_ms": _ms(self.jitter.quantile_ns(0.99)),
             "period_jitter_max_ms": _ms(self.jitter.max_ns),
+            "tick_late_p50_ms": _ms(self.tick_late.quantile_ns(0.5)),
             "tick_late_p99_ms": _ms(self.tick_late.quantile_ns(0.99)),
             "tick_late_max_ms": _ms(self.tick_late.max_ns),
         }

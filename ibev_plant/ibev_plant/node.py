@@ -319,7 +319,11 @@ class PlantNode(IbevNode):
         self.ack_wait_s = 0.0  # total wall time held
         self.ack_wait_max_s = 0.0  # longest hold
         self.flow_dropped: Optional[str] = None  # why flow control was dropped (None: it is not)
-        self.latency: Optional[LatencyRecorder] = None  # realtime: made at the start
+        # realtime: built here, off the start's critical path; its origin is set at the start
+        self.latency: Optional[LatencyRecorder] = (
+            LatencyRecorder(self.dt_ns, settle_steps=int(round(LATENCY_SETTLE_S * 1e9
+                                                               / self.dt_ns)))
+            if p.time_mode == "realtime" else None)
         self.pub_clock = self.pub(Clock, contract.CLOCK) if p.time_mode == "sim" else None
         self.pub_start = self.pub(Header, contract.PLANT_START)  # latched: late joiners too
         self.pubs = {name: self.pub(t, name) for name, t in (
@@ -457,12 +461,10 @@ class PlantNode(IbevNode):
             self._publish_step(0)
         else:
             self.t0_ns = self.get_clock().now().nanoseconds
-            # the grid of the latency figures: t_0 on the steady clock
-            self.latency = LatencyRecorder(
-                self.dt_ns, origin_ns=time.monotonic_ns(),
-                settle_steps=int(round(LATENCY_SETTLE_S * 1e9 / self.dt_ns)))
             # the timer first: its ticks keep to t_0 + k * dt, however long step 0 takes
-            # (no tick runs before this callback returns)
+            # (no tick runs before this callback returns); the latency figures' grid starts
+            # with it, on the steady clock
+            self.latency.start(time.monotonic_ns())
             self.create_timer(self.dt_ns * 1e-9, self.guard(self._on_tick))
             # the start protocol: t_0 goes out (latched) before the first sample
             self.pub_start.publish(convert.start_to_msg(self.t0_ns))

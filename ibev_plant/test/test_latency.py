@@ -206,7 +206,8 @@ def test_origin_defaults_to_sample_0_and_an_explicit_one_counts_from_there():
     s = rec.summary()
     assert s["missed"] == 1 and s["pending"] == 0 and s["steps"] == 2
     # counter-example: the same events on a grid from 0 (7 ms earlier) miss step 0 too
-    rec0 = LatencyRecorder(DT, origin_ns=0)
+    rec0 = LatencyRecorder(DT)
+    rec0.start(0)
     rec0.sample_published(0, 7 * MS)
     rec0.command_taken(0, 7 * MS + DT - 1)
     rec0.sample_published(1, 7 * MS + DT)
@@ -264,6 +265,8 @@ def test_bad_inputs_name_the_value_and_what_is_accepted():
     with pytest.raises(ValueError, match="step 1 is ahead of the newest published sample "
                        r"\(step 0\)"):
         rec.command_taken(1, DT)
+    with pytest.raises(ValueError, match="after step 0 was published; accepted only before"):
+        rec.start(0)
 
 
 class _ListRecorder(LatencyRecorder):
