@@ -41,6 +41,21 @@ def test_ros_loop_bounds_json_has_the_issue_keys(ros_env):
             res[f"floor_{mode}_s"] / res[f"ring_{mode}_s"])
 
 
+def test_ros_realtime_json_has_the_issue_keys(ros_env):
+    """A 2 s realtime run at 100 Hz, composed: the plant's latency line reaches the JSON."""
+    res = _run(["benchmarks/ros_realtime.py", "--duration-s", "2", "--rates", "100",
+                "--modes", "composed", "--no-warmup", "--timeout-margin-s", "240"], ros_env)
+    r = res["composed"]["100"]
+    assert "error" not in r, r
+    for key in ("p50_ms", "p99_ms", "max_ms", "missed", "steps", "period_jitter_ms"):
+        assert key in r, key
+    assert r["steps"] == 200 and 0 <= r["missed"] <= r["steps"]
+    assert 0.0 < r["p50_ms"] <= r["p99_ms"] <= r["max_ms"]
+    assert r["period_jitter_ms"] >= 0.0 and len(r["load_avg_before"]) == 3
+    assert "composed" in res["highest_rate_without_miss"] and "processes" not in res
+    assert res["target_100hz"]["composed"]["met"] in (True, False)
+
+
 def _marked_env(ros_env):
     """The run's environment with a marker of its own, to find every process it started."""
     marker = uuid.uuid4().hex
