@@ -18,11 +18,12 @@ A warm-up run (2 s, composed, the first rate; not reported) comes first, unless
 inside the first callbacks), which is not what this measures.
 
 Each run is in a process group of its own and is killed, group and all, past
-``duration + --timeout-margin-s``; the load average is recorded before and after each run,
-and the peak RSS of the run's largest process. ``--gc off`` disables Python's cyclic
-garbage collector in every node process (a ``sitecustomize`` on PYTHONPATH),
-``--executor single`` runs the nodes on rclpy's SingleThreadedExecutor instead of the
-EventsExecutor: both to see what stands in the way of higher rates.
+``duration + --timeout-margin-s``; recorded with each run: the load average before and
+after, the peak RSS of its largest process and the CPU time of all its processes.
+``--gc off`` disables Python's cyclic garbage collector in every node process (a
+``sitecustomize`` on PYTHONPATH), ``--executor single`` runs the nodes on rclpy's
+SingleThreadedExecutor instead of the EventsExecutor: both to see what stands in the way
+of higher rates.
 
 The last line printed is one JSON object: ``{"composed": {"100": {"p50_ms", "p99_ms",
 "max_ms", "missed", "steps", "period_jitter_ms", ...}, ...}, "processes": {...},
@@ -115,10 +116,12 @@ def gc_off_dir(parent: Path) -> Path:
 
 
 def run_group(cmd, env, log_path: Path, timeout_s: float):
-    """Run ``cmd`` in a process group of its own; (exit status, peak RSS MiB, timed out).
+    """Run ``cmd`` in a process group of its own; (exit status, peak RSS MiB, CPU s, timed
+    out).
 
     ``os.wait4`` gives the rusage of that child including the descendants it waited for
-    (run_cycle.sh waits for every node): the peak RSS of the run's largest process. Past
+    (run_cycle.sh waits for every node): the peak RSS of the run's largest process and the
+    CPU time (user + system) of all of them, start-up and report included. Past
     ``timeout_s`` the group gets SIGTERM (run_cycle.sh stops its nodes), SIGKILL 30 s
     later; whatever is left in the group when the child ends is killed too.
     """
@@ -155,7 +158,8 @@ def run_group(cmd, env, log_path: Path, timeout_s: float):
         timer.cancel()
     proc.returncode = os.waitstatus_to_exitcode(status)
     kill_group(signal.SIGKILL)  # nothing of the run outlives it
-    return proc.returncode, usage.ru_maxrss / 1024.0, bool(timed_out)
+    cpu_s = usage.ru_utime + usage.ru_stime
+    return proc.returncode, usage.ru_maxrss / 1024.0, cpu_s, bool(timed_out)
 
 
 def run_one(mode: str, rate_hz: float, cycle: Path, out: Path, a, env) -> dict:
@@ -167,9 +171,11 @@ def run_one(mode: str, rate_hz: float, cycle: Path, out: Path, a, env) -> dict:
     timeout_s = a.duration_s + a.timeout_margin_s
     load_before = os.getloadavg()
     t0 = time.monotonic()
-    rc, rss_mb, timed_out = run_group(cmd, env, out.parent / f"{out.name}.stdout", timeout_s)
+    rc, rss_mb, cpu_s, timed_out = run_group(cmd, env, out.parent / f"{out.name}.stdout",
+                                             timeout_s)
     wall_s = time.monotonic() - t0
-    res = {"rc": rc, "wall_s": round(wall_s, 1), "peak_rss_mb": round(rss_mb, 1),
+    res = {"rc": rc, "wall_s": round(wall_s, 1), "cpu_s": round(cpu_s, 1),
+           "peak_rss_mb": round(rss_mb, 1),
            "load_avg_before": [round(x, 2) for x in load_before],
            "load_avg_after": [round(x, 2) for x in os.getloadavg()]}
     log = out / "run.log"
