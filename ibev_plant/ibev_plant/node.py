@@ -92,7 +92,7 @@ from ibev_plant.latency import LatencyRecorder, format_line
 CHEMISTRIES = ("auto",) + catalogue.BATTERY_KINDS
 #: Exit status of the ``plant`` console script when the watchdog ended a sim run.
 WATCHDOG_EXIT_STATUS = 3
-#: Start-up left out of the latency line's ``*_settled`` figures (s of steps): the other
+#: Start-up left out of the latency line's ``*_settled`` figures (s): the other
 #: nodes' first callbacks (imports, compiled kernels loaded) answer late once.
 LATENCY_SETTLE_S = 1.0
 #: Topics the plant publishes, in the order of one step.
