@@ -780,7 +780,13 @@ def _exit_timer(status: int, timeout_s: float) -> Optional[Callable[[], None]]:
 
 def _bounded_teardown(nodes: Sequence[Node], executor, status: int) -> None:
     """:func:`_teardown`, ended with ``_exit(status)`` after :data:`TEARDOWN_TIMEOUT_S`
-    (with the threads' tracebacks on stderr a second before, to say where it hung)."""
+    (with the threads' tracebacks on stderr a second before, to say where it hung).
+
+    After the teardown the process ends here with ``_exit(status)`` as well: the
+    EventsExecutor's C++ destructor, which would run when the executor is released, aborts
+    the process ("Destroying callback manager with callbacks remaining", SIGABRT) when a
+    signal cut the start-up short; there is nothing left to release that the OS does not.
+    """
     for stream in (sys.stdout, sys.stderr):
         with contextlib.suppress(Exception):
             stream.flush()  # _exit does not flush
@@ -793,6 +799,10 @@ def _bounded_teardown(nodes: Sequence[Node], executor, status: int) -> None:
         if disarm is not None:
             disarm()
             faulthandler.cancel_dump_traceback_later()
+    for stream in (sys.stdout, sys.stderr):
+        with contextlib.suppress(Exception):
+            stream.flush()
+    os._exit(status)
 
 
 def construction_error(exc: BaseException) -> Optional[str]:
