@@ -469,7 +469,8 @@ def main(args: Optional[List[str]] = None) -> None:
     except ValueError as exc:
         print(f"composed: error: {exc}", file=sys.stderr)
         sys.exit(2)
-    sys.exit(run_nodes(facs, args=[argv[0]] + ros, executor_kind="events", process=True))
+    sys.exit(run_nodes(facs, args=[argv[0]] + ros, executor_kind="events", process=True,
+                       exit_process=True))
 
 
 if __name__ == "__main__":

@@ -443,4 +443,4 @@ def main(args=None) -> None:
     """Console script ``energy_monitor``: exit 0 on completion or SIGINT/SIGTERM (report
     written either way), 1 if the node failed, 2 for a parameter error (``run_nodes``)."""
     sys.exit(run_nodes([EnergyMonitor], args=sys.argv if args is None else args,
-                       process=True))
+                       process=True, exit_process=True))

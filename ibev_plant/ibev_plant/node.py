@@ -669,7 +669,7 @@ def main(args: Optional[List[str]] = None) -> None:
         return WATCHDOG_EXIT_STATUS if rc == 0 and made and made[0].watchdog_fault else rc
 
     sys.exit(run_nodes([factory], args=args if args is not None else sys.argv, process=True,
-                       final_status=status))
+                       final_status=status, exit_process=True))
 
 if __name__ == "__main__":
     main()

@@ -663,11 +663,16 @@ def flush_publishers(node: Node, timeout_s: float = 2.0,
 
 def run_nodes(factories: Sequence[Callable[[], IbevNode]], args: Optional[List[str]] = None,
               executor_kind: Optional[str] = None, process: bool = False,
-              final_status: Optional[Callable[[int], int]] = None) -> int:
+              final_status: Optional[Callable[[int], int]] = None,
+              exit_process: bool = False) -> int:
     """Create the nodes, spin them on one executor until done, shut down cleanly.
 
     Parameters
     ----------
+    exit_process : bool
+        With ``process``: end the process with ``_exit(status)`` right after the teardown
+        instead of returning (:func:`_bounded_teardown`; the node mains, which have nothing
+        to do after this call).
     process : bool
         True in a node process (the console scripts): the teardown is bounded by
         :data:`TEARDOWN_TIMEOUT_S`, after which the process ends with its status anyway
@@ -729,7 +734,7 @@ def run_nodes(factories: Sequence[Callable[[], IbevNode]], args: Optional[List[s
     if final_status is not None:
         rc = final_status(rc)
     if process:
-        _bounded_teardown(nodes, executor, rc)
+        _bounded_teardown(nodes, executor, rc, exit_process=exit_process)
     else:
         _teardown(nodes, executor)
     return rc
@@ -778,14 +783,16 @@ def _exit_timer(status: int, timeout_s: float) -> Optional[Callable[[], None]]:
     return lambda: libc.timer_delete(timer)
 
 
-def _bounded_teardown(nodes: Sequence[Node], executor, status: int) -> None:
+def _bounded_teardown(nodes: Sequence[Node], executor, status: int,
+                      exit_process: bool = False) -> None:
     """:func:`_teardown`, ended with ``_exit(status)`` after :data:`TEARDOWN_TIMEOUT_S`
     (with the threads' tracebacks on stderr a second before, to say where it hung).
 
-    After the teardown the process ends here with ``_exit(status)`` as well: the
-    EventsExecutor's C++ destructor, which would run when the executor is released, aborts
-    the process ("Destroying callback manager with callbacks remaining", SIGABRT) when a
-    signal cut the start-up short; there is nothing left to release that the OS does not.
+    With ``exit_process`` the process ends here with ``_exit(status)`` after the teardown
+    as well: the EventsExecutor's C++ destructor, which would run when the executor is
+    released, aborts the process ("Destroying callback manager with callbacks remaining",
+    SIGABRT) when a signal cut the start-up short; nothing is left that the OS does not
+    release. For callers with nothing to do after :func:`run_nodes` (the node mains).
     """
     for stream in (sys.stdout, sys.stderr):
         with contextlib.suppress(Exception):
@@ -799,10 +806,11 @@ def _bounded_teardown(nodes: Sequence[Node], executor, status: int) -> None:
         if disarm is not None:
             disarm()
             faulthandler.cancel_dump_traceback_later()
-    for stream in (sys.stdout, sys.stderr):
-        with contextlib.suppress(Exception):
-            stream.flush()
-    os._exit(status)
+    if exit_process:
+        for stream in (sys.stdout, sys.stderr):
+            with contextlib.suppress(Exception):
+                stream.flush()
+        os._exit(status)
 
 
 def construction_error(exc: BaseException) -> Optional[str]:
@@ -860,7 +868,7 @@ def node_main(factory: Callable[[], IbevNode]) -> Callable[[Optional[List[str]]]
     """The standard ``main(args=None)`` of a one-node process built by ``factory``."""
     def main(args: Optional[List[str]] = None) -> None:
         sys.exit(run_nodes([factory], args=args if args is not None else sys.argv,
-                           process=True))
+                           process=True, exit_process=True))
     return main
 
 
