@@ -50,6 +50,8 @@ Options:
                     such as paper_fit runs its member of the plant's chemistry) or a
                     parameter file (default: molina_itb3); not with --params params_path
   --list-vehicles   list the vehicle names and exit
+  --no-plots        leave out plots/ (saves the ibev-analyse pass over the bag; the report
+                    is the same; plots can be drawn later: ibev-analyse RUN/bag --plots DIR)
   --out DIR         run directory (default runs/<timestamp>/); created if missing, must be
                     writable and hold no earlier run (report.json or bag/)
   --params FILE     node parameter overrides, YAML in the ros__parameters form, merged over
@@ -91,7 +93,7 @@ in_list() { local x="$1"; shift; for v in "$@"; do [ "$v" = "$x" ] && return 0; 
 need_value() { [ $# -ge 2 ] && [ -n "$2" ] || die_usage "$1 needs a value"; }
 
 MODEL=IMK-1; CYCLE=flat; ESTIMATOR=$DEFAULT_ESTIMATOR; CONTROLLER=$DEFAULT_CONTROLLER; MODE=processes; TIME_MODE=sim; RATE_HZ=100; NOISE=0; SEED=0; OUT=""
-PARAMS=""; VEHICLE_ARG=""; LIST_VEHICLES=0; PLANT_SRC=sim
+PARAMS=""; VEHICLE_ARG=""; LIST_VEHICLES=0; PLANT_SRC=sim; PLOTS=1
 ROS_EXTRA=()
 while [ $# -gt 0 ]; do
   case "$1" in
@@ -113,6 +115,7 @@ while [ $# -gt 0 ]; do
     --plant) need_value "$@"; PLANT_SRC="$2"; shift 2
       in_list "$PLANT_SRC" sim external || die_usage "--plant '$PLANT_SRC' is not accepted; accepted: sim external" ;;
     --noise) NOISE=1; shift ;;
+    --no-plots) PLOTS=0; shift ;;
     --seed) need_value "$@"; SEED="$2"; shift 2
       [[ "$SEED" =~ ^[0-9]+$ ]] || die_usage "--seed '$SEED' is not accepted; accepted: an integer >= 0" ;;
     --out) need_value "$@"; OUT="$2"; shift 2 ;;
@@ -122,7 +125,7 @@ while [ $# -gt 0 ]; do
     --vehicle) need_value "$@"; VEHICLE_ARG="$2"; shift 2 ;;
     --list-vehicles) LIST_VEHICLES=1; shift ;;
     --) shift; ROS_EXTRA=("$@"); break ;;
-    *) die_usage "unknown option '$1'; accepted: --model --cycle --estimator --controller --mode --time-mode --rate-hz --plant --noise --seed --out --params --vehicle --list-vehicles --help, then -- ROS_ARGS" ;;
+    *) die_usage "unknown option '$1'; accepted: --model --cycle --estimator --controller --mode --time-mode --rate-hz --plant --noise --no-plots --seed --out --params --vehicle --list-vehicles --help, then -- ROS_ARGS" ;;
   esac
 done
 
@@ -483,8 +486,9 @@ if [ -d "$OUT/bag" ] && [ ! -f "$OUT/bag/metadata.yaml" ]; then
 fi
 if [ ! -f "$REPORT" ] && [ -d "$OUT/bag" ]; then
   say "no report.json from the energy monitor: writing it from the bag (ibev-analyse $OUT/bag --json)"
-  if "$BIN/ibev-analyse" "$OUT/bag" --json --plots "$OUT/plots" > "$REPORT.tmp" 2>>"$LOG"; then
-    mv -f "$REPORT.tmp" "$REPORT"; PLOTS_DONE=1
+  plot_args=(); [ "$PLOTS" = 1 ] && plot_args=(--plots "$OUT/plots")
+  if "$BIN/ibev-analyse" "$OUT/bag" --json ${plot_args[@]+"${plot_args[@]}"} > "$REPORT.tmp" 2>>"$LOG"; then
+    mv -f "$REPORT.tmp" "$REPORT"; PLOTS_DONE=$PLOTS
   else
     rm -f "$REPORT.tmp"; say "error: ibev-analyse could not read $OUT/bag (see $LOG)"
   fi
@@ -512,7 +516,7 @@ if [ -f "$REPORT" ]; then
     say "note: ibev_msgs_py.inputs_report is not installed; input rejection counters not merged"
   fi
 fi
-if [ "$PLOTS_DONE" = 0 ] && [ -d "$OUT/bag" ]; then
+if [ "$PLOTS" = 1 ] && [ "$PLOTS_DONE" = 0 ] && [ -d "$OUT/bag" ]; then
   if ! "$BIN/ibev-analyse" "$OUT/bag" --plots "$OUT/plots" >>"$LOG" 2>&1; then
     say "error: ibev-analyse $OUT/bag --plots $OUT/plots failed (see $LOG)"
     [ "$INCOMPLETE" = 1 ] || exit 1
@@ -530,5 +534,6 @@ if [ "$INCOMPLETE" = 1 ]; then
   say "run FAILED: $OUT (report.json: complete false, faults, incomplete_reason)"
   exit 1
 fi
-say "done: $OUT (report.json, bag/, plots/, run.log)"
+if [ "$PLOTS" = 1 ]; then say "done: $OUT (report.json, bag/, plots/, run.log)"
+else say "done: $OUT (report.json, bag/, run.log; no plots: --no-plots)"; fi
 echo "$OUT"

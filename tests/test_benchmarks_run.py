@@ -63,13 +63,13 @@ def _marked_env(ros_env):
 
 
 def test_a_benchmark_that_times_out_stops_every_child(ros_env):
-    """The floor's timed stand-in cannot finish 10^7 steps in 20 s: the benchmark fails
+    """The floor's timed stand-in cannot finish 10^7 steps in 8 s: the benchmark fails
     naming the timeout, with each child's status and log, and no stand-in is left."""
     env, marker = _marked_env(ros_env)
     out = procs.run([sys.executable, "benchmarks/ros_floor.py", "--mode", "processes",
-                     "--steps", "10000000", "--timeout-s", "20"], 300.0, cwd=ROOT, env=env)
+                     "--steps", "10000000", "--timeout-s", "8"], 300.0, cwd=ROOT, env=env)
     assert out.returncode != 0
-    assert "did not end within 20 s" in out.stderr, out.describe()
+    assert "did not end within 8 s" in out.stderr, out.describe()
     assert "child4-plant" in out.stderr and "child0-monitor" in out.stderr
     assert procs.processes_with_env("IBEV_SURVIVOR_MARK", marker) == {}
 

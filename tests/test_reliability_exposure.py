@@ -100,7 +100,7 @@ def test_run_cycle_gives_its_nodes_localhost_and_a_domain_of_its_own(tmp_path):
     out = tmp_path / "run"
     # wltc3b: 180000 steps, minutes of work: the nodes are alive while this test reads them
     run = procs.Child(["bash", SCRIPT, "--cycle", "wltc3b", "--mode", "processes",
-                       "--out", out], env=env, log_dir=tmp_path, name="run_cycle",
+                       "--no-plots", "--out", out], env=env, log_dir=tmp_path, name="run_cycle",
                       extra_logs=[out / "run.log"])
     try:
         t_end = time.monotonic() + 300

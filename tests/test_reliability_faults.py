@@ -317,12 +317,14 @@ def long_cycle_csv(tmp_path_factory):
 class Run:
     """One scripts/run_cycle.sh --mode processes in the background."""
 
-    def __init__(self, tmp_path, cycle, env, mode="processes"):
+    def __init__(self, tmp_path, cycle, env, mode="processes", plots=False):
         self.out = tmp_path / "run"
+        self.plots = plots  # the tests of the report paths that draw them ask for plots
         # output to a file (a pipe would tie the test to every process holding it), the
         # script and its nodes in a process group of their own
         self.child = procs.Child(["bash", SCRIPT, "--mode", mode, "--cycle", cycle,
-                                  "--out", self.out], env=env, log_dir=tmp_path, name="stdout",
+                                  "--out", self.out] + ([] if plots else ["--no-plots"]),
+                                 env=env, log_dir=tmp_path, name="stdout",
                                  merge_stderr=True, extra_logs=[self.out / "run.log"])
         self.proc = self.child.proc
         self.stdout = self.child.out_path
@@ -428,8 +430,8 @@ class Run:
 def start_run(tmp_path, cycle_csv, ros_env):
     runs = []
 
-    def start(mode="processes", cycle=cycle_csv):
-        runs.append(Run(tmp_path, cycle, ros_env(), mode))
+    def start(mode="processes", cycle=cycle_csv, plots=False):
+        runs.append(Run(tmp_path, cycle, ros_env(), mode, plots))
         return runs[-1]
 
     yield start
@@ -488,7 +490,7 @@ def assert_watchdog_fault(run, rc, killed):
     assert faults["plant"]["step_reached"] == bag_counts(run.out)["/plant/energy"] - 1
     assert f"{killed} (pid {run.pids()[killed]}) killed by SIGKILL" in rep["incomplete_reason"]
     assert_counts_match_report(run, rep, safe_step=True)
-    assert sorted(p.name for p in (run.out / "plots").glob("*.png"))
+    assert bool(sorted((run.out / "plots").glob("*.png"))) is run.plots
     assert_stopped_cleanly(run)
     return rep
 
@@ -496,7 +498,7 @@ def assert_watchdog_fault(run, rc, killed):
 @pytest.mark.ros
 @pytest.mark.slow
 def test_controller_killed_plant_goes_safe_run_incomplete(start_run):
-    run = start_run()
+    run = start_run(plots=True)
     run.wait_progress()
     run.freeze_monitor()
     os.kill(run.pids()["controller"], signal.SIGKILL)
@@ -528,7 +530,7 @@ def test_estimator_killed_controller_stops_plant_goes_safe(start_run):
 @pytest.mark.ros
 @pytest.mark.slow
 def test_energy_monitor_killed_others_finish_report_from_partial_bag(start_run):
-    run = start_run()
+    run = start_run(plots=True)
     run.wait_progress()
     run.freeze_monitor_with_data_on_disk()  # the others cannot finish before it is gone
     pid = run.pids()["energy_monitor"]

@@ -40,7 +40,7 @@ SOLO = "car2"
 def start(args, out: Path, env, ns=None):
     """run_cycle.sh in the background, in a process group of its own (all vehicles share
     one domain on purpose: cross-talk would show)."""
-    cmd = ["bash", SCRIPT, *args, "--mode", "processes", "--out", out]
+    cmd = ["bash", SCRIPT, *args, "--mode", "processes", "--no-plots", "--out", out]
     if ns:
         cmd += ["--", "-r", f"__ns:=/{ns}"]
     return procs.Child(cmd, env=env, log_dir=out.parent / "logs", name=out.name,

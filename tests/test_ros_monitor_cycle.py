@@ -115,7 +115,9 @@ def test_run_cycle_bag_counts_and_analyse_reproduces_report(tmp_path, mode, offl
     cycle, offline_rep, cols, table = offline
     out = tmp_path / "run"
     env = ros_env()
-    proc = run_script(["--cycle", cycle, *PAIR, "--mode", mode, "--out", out], env=env)
+    plots = mode == "composed"  # the Fig. 7 pass over the bag once is enough
+    proc = run_script(["--cycle", cycle, *PAIR, "--mode", mode, "--out", out]
+                      + ([] if plots else ["--no-plots"]), env=env)
     assert proc.returncode == 0, proc.describe()
     rep = json.loads((out / "report.json").read_text())
     assert rep["complete"] is True and rep["energy_source"] == "plant"
@@ -169,4 +171,4 @@ def test_run_cycle_bag_counts_and_analyse_reproduces_report(tmp_path, mode, offl
     assert rep["soc_end"] == pytest.approx(offline_rep["soc_end"], abs=1e-5)
 
     pngs = sorted(p.name for p in (out / "plots").glob("*.png"))
-    assert len(pngs) == 7 and "fig7_all.png" in pngs
+    assert (len(pngs) == 7 and "fig7_all.png" in pngs) if plots else pngs == []

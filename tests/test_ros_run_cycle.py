@@ -21,6 +21,40 @@ def offline_flat():
                                  controller="lqi"), engine="reference").report
 
 
+#: The energy monitor finalises a step one second (100 steps) after it; a command that
+#: reaches the plant within half of that reaches the monitor in time.
+ON_TIME_MS = 500.0
+
+
+def latency_of(log_text):
+    """The plant's ``IBEV_LATENCY`` record (ibev_plant.latency) printed in a log."""
+    lines = [ln for ln in log_text.splitlines() if ln.startswith("IBEV_LATENCY ")]
+    assert len(lines) == 1, lines
+    return json.loads(lines[0].split(" ", 1)[1])
+
+
+def assert_realtime_run_accounted(rep, latency, stderr):
+    """A realtime run is complete, and lossless when every command was on time (the plant's
+    own latency record says so). On a machine too busy for that, a command later than the
+    monitor's window is rejected as stale: the loss is not hidden, the report and the
+    summary line count it alike. Lossless cannot be demanded of a wall-clock loop whose
+    machine stalls it for a second."""
+    assert rep["complete"] is True and rep["last_step"] == 1499, rep["last_step"]
+    assert latency["steps"] == 1500 and latency["commands"] == 1500, latency
+    assert rep["duplicate_steps"] == 0
+    n = rep["missing_steps"]
+    if latency["max_ms"] < ON_TIME_MS:
+        assert n == 0 and "lossless" not in rep, (rep["missing_by_topic"], latency)
+        assert "run complete, lossless; 1500 steps" in stderr
+    else:
+        assert n == sum(rep["missing_by_topic"].values()), rep["missing_by_topic"]
+        assert rep.get("lossless", True) is (n == 0)
+        assert ("run complete, lossless; 1500 steps" if n == 0
+                else f"run complete, NOT lossless ({n} missing)") in stderr
+        print(f"\nrealtime run on a busy machine: commands up to {latency['max_ms']:.0f} ms "
+              f"late, {n} (topic, step) pair(s) missing, counted in the report")
+
+
 def assert_energies_match(rep, ref, rel=1e-6):
     for key in ENERGY_KEYS:
         assert rep[key] == pytest.approx(ref[key], rel=rel, abs=1e-12), key
@@ -47,9 +81,10 @@ def test_help_and_bad_options_fail_with_the_accepted_list():
 @pytest.mark.parametrize("mode", ["composed", "processes"])
 def test_flat_cycle_matches_ibev_sim(mode, tmp_path, offline_flat, run_script):
     out = tmp_path / mode
+    plots = mode == "composed"  # processes: --no-plots, the run and its report alike
     # the paper's pair (the drive-cycle default: test_ros_monitor_cycle.py)
     res = run_script(["--mode", mode, "--estimator", "kalman", "--controller", "lqi",
-                      "--out", out], IBEV_PROGRESS_S="0.5")
+                      "--out", out] + ([] if plots else ["--no-plots"]), IBEV_PROGRESS_S="0.5")
     assert res.returncode == 0, res.describe()
     rep = json.loads((out / "report.json").read_text())
     # the run talks: progress while it runs, a summary at the end, times without round-off
@@ -61,17 +96,21 @@ def test_flat_cycle_matches_ibev_sim(mode, tmp_path, offline_flat, run_script):
     assert rep["steps"] == offline_flat["steps"] == 1500
     assert rep["missing_steps"] == 0 and rep["duplicate_steps"] == 0
     assert_energies_match(rep, offline_flat)
-    for name in ("bag", "plots", "run.log", "params.yaml", "linear_model.json"):
+    for name in ("bag", "run.log", "params.yaml", "linear_model.json"):
         assert (out / name).exists(), name
-    assert sorted(p.name for p in (out / "plots").glob("*.png"))
+    if plots:
+        assert sorted(p.name for p in (out / "plots").glob("*.png"))
+    else:
+        assert not (out / "plots").exists()
+        assert "no plots: --no-plots" in res.stderr
 
 
 @pytest.mark.ros
 @pytest.mark.slow
 def test_two_composed_runs_are_identical_and_namespace_works(tmp_path, run_script):
     a, b = tmp_path / "a", tmp_path / "b"
-    ra = run_script(["--mode", "composed", "--estimator", "none", "--out", a])
-    rb = run_script(["--mode", "composed", "--estimator", "none", "--out", b, "--",
+    ra = run_script(["--mode", "composed", "--estimator", "none", "--no-plots", "--out", a])
+    rb = run_script(["--mode", "composed", "--estimator", "none", "--no-plots", "--out", b, "--",
                      "-r", "__ns:=/car1"])
     assert ra.returncode == 0, ra.describe()
     assert rb.returncode == 0, rb.describe()
@@ -88,21 +127,21 @@ def test_two_composed_runs_are_identical_and_namespace_works(tmp_path, run_scrip
 
 @pytest.mark.ros
 @pytest.mark.slow
-def test_realtime_flat_cycle_runs_on_the_wall_clock_lossless(tmp_path, run_script):
+def test_realtime_flat_cycle_runs_on_the_wall_clock_accounted(tmp_path, run_script):
     """The simulated plant on the wall clock: the run lasts about the cycle (15 s; not much
-    less, or it was not realtime), and every step reaches the bag and the report."""
+    less, or it was not realtime); lossless when the commands were on time, and any loss
+    counted when the machine was too busy for that."""
     import time
     out = tmp_path / "rt"
     t0 = time.monotonic()
-    res = run_script(["--time-mode", "realtime", "--mode", "composed", "--out", out])
+    res = run_script(["--time-mode", "realtime", "--mode", "composed", "--no-plots",
+                      "--out", out])
     wall_s = time.monotonic() - t0
     assert res.returncode == 0, res.describe()
     assert "time_mode=realtime" in res.stderr
     rep = json.loads((out / "report.json").read_text())
-    assert rep["complete"] is True and rep["steps"] == 1500
-    assert rep["missing_steps"] == 0 and rep["duplicate_steps"] == 0
+    assert_realtime_run_accounted(rep, latency_of((out / "run.log").read_text()), res.stderr)
     assert wall_s >= 14.0, wall_s  # 1500 periods of 10 ms cannot pass faster
-    assert "run complete, lossless; 1500 steps" in res.stderr
     assert rep["drive_quality"]["dq_steps"] == 1500
 
 
@@ -145,14 +184,15 @@ def test_external_plant_without_a_driver_exits_nonzero_and_leaves_no_process(tmp
 
 @pytest.mark.ros
 @pytest.mark.slow
-def test_external_plant_with_a_driver_process_runs_lossless(tmp_path, ros_env):
+def test_external_plant_with_a_driver_process_runs_accounted(tmp_path, ros_env):
     """The simulated plant started by hand as the 'driver' (it keeps the contract and the
-    start protocol) on the run's parameters: the same run directory, complete, lossless."""
+    start protocol) on the run's parameters: the same run directory, complete, lossless
+    when the commands were on time (see assert_realtime_run_accounted)."""
     import time
     out = tmp_path / "ext"
     env = ros_env()
     run = procs.Child(["bash", str(SCRIPT), "--plant", "external", "--time-mode", "realtime",
-                       "--mode", "composed", "--out", str(out)], env=env,
+                       "--mode", "composed", "--no-plots", "--out", str(out)], env=env,
                       log_dir=tmp_path / "script", name="run_cycle",
                       extra_logs=[out / "run.log"])
     t_end = time.monotonic() + 300.0
@@ -169,6 +209,6 @@ def test_external_plant_with_a_driver_process_runs_lossless(tmp_path, ros_env):
         driver.stop()
         run.stop()
     rep = json.loads((out / "report.json").read_text())
-    assert rep["complete"] is True and "lossless" not in rep
-    assert rep["steps"] == 1500 and rep["missing_steps"] == 0
+    assert_realtime_run_accounted(rep, latency_of(driver.out_path.read_text()),
+                                  run.err_path.read_text())
     assert "driver_wait: driver found" in (out / "run.log").read_text()

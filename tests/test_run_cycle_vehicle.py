@@ -23,7 +23,7 @@ def test_vehicle_file_reaches_plant_and_design_model(tmp_path, run_script):
     overrides.write_text(f"/**/plant:\n  ros__parameters:\n    params_path: {heavy}\n")
     out = tmp_path / "run"
     res = run_script(["--mode", "composed", "--estimator", "none", "--params", overrides,
-                      "--out", out])
+                      "--no-plots", "--out", out])
     assert res.returncode == 0, res.describe()
     assert f"vehicle parameters {heavy.resolve()}" in (out / "run.log").read_text()
 
