@@ -5,8 +5,11 @@ Every YAML value is written as
 where it came from; ``assumed`` values must carry a ``reason``, the others a ``source``.
 ``fitted`` values come from the least-squares fit of :mod:`ibev_plant.fit` to the paper's
 printed matrices; their ``source`` names the printed features that determine them and an
-optional ``residual`` says how well those features are met. The canonical files are package
-data: ``ibev_plant/data/molina_itb3_{liion,leadacid}.yaml`` (the default everywhere) and
+optional ``residual`` says how well those features are met. An ``assumed`` value may also
+carry a plausible range, ``range: [lo, hi]`` with its ``range_reason`` (what the ensemble
+of ``ibev-reproduce --ensemble`` samples); the range must contain the value and lie inside
+the field's accepted range. Files without ranges load as before. The canonical files are
+package data: ``ibev_plant/data/molina_itb3_{liion,leadacid}.yaml`` (the default everywhere) and
 ``ibev_plant/data/paper_fit_{liion,leadacid}.yaml`` (:func:`named_params`).
 
 Validation happens in ``__post_init__``: every error names the section and field, the value
@@ -248,6 +251,8 @@ class PlantParams:
     integration: IntegrationParams
     tags: Mapping[str, str] = field(default_factory=dict, compare=False)
     notes: Mapping[str, str] = field(default_factory=dict, compare=False)
+    #: ``section.field`` -> (lo, hi, reason): the plausible range of an assumed value
+    ranges: Mapping[str, Tuple[float, float, str]] = field(default_factory=dict, compare=False)
 
     def __post_init__(self):
         if self.battery_kind not in BATTERY_KINDS:
@@ -284,7 +289,7 @@ def _field_names(cls) -> Tuple[str, ...]:
 
 
 def _unpack_tagged(section: str, name: str, entry: Any, tags: Dict[str, str],
-                   notes: Dict[str, str]) -> Any:
+                   notes: Dict[str, str], ranges: Optional[Dict[str, tuple]] = None) -> Any:
     key = f"{section}.{name}"
     if not isinstance(entry, Mapping) or "value" not in entry:
         raise ValueError(f"{key}: expected a mapping {{value: ..., tag: {'|'.join(TAGS)}}},"
@@ -298,10 +303,57 @@ def _unpack_tagged(section: str, name: str, entry: Any, tags: Dict[str, str],
         raise ValueError(f"{key}: tag {tag!r} requires a 'source'")
     tags[key] = tag
     notes[key] = str(entry.get("reason") or entry.get("source"))
+    if ranges is not None and ("range" in entry or "range_reason" in entry):
+        ranges[key] = _unpack_range(key, entry, tag)
     return entry["value"]
 
 
-def _build_section(section: str, cls, raw: Any, tags, notes, extra: Optional[dict] = None):
+def _unpack_range(key: str, entry: Mapping[str, Any], tag: str) -> Tuple[float, float, str]:
+    """The ``range: [lo, hi]`` and ``range_reason`` of one entry, checked against its value
+    (the field's own accepted range is checked once the section is built)."""
+    if tag != "assumed":
+        raise ValueError(f"{key}.range: given on a {tag!r} value; accepted only on 'assumed' "
+                         f"values (a printed, derived or fitted number is not a choice)")
+    if "range" not in entry:
+        raise ValueError(f"{key}.range_reason: given without 'range'; accepted both together")
+    raw = entry["range"]
+    if (not isinstance(raw, (list, tuple)) or len(raw) != 2
+            or any(isinstance(v, bool) or not isinstance(v, (int, float))
+                   or not math.isfinite(float(v)) for v in raw)):
+        raise ValueError(f"{key}.range = {raw!r}; accepted [lo, hi], two finite numbers")
+    lo, hi = (float(v) for v in raw)
+    if lo > hi:
+        raise ValueError(f"{key}.range = [{lo:g}, {hi:g}]: min > max; accepted lo <= hi")
+    value = entry["value"]
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ValueError(f"{key}.range: the value {value!r} is not a number; accepted a range "
+                         f"only on numeric values")
+    if not lo <= float(value) <= hi:
+        raise ValueError(f"{key}.range = [{lo:g}, {hi:g}] does not contain the value "
+                         f"{value!r}; accepted a range with lo <= value <= hi")
+    reason = str(entry.get("range_reason", "") or "").strip()
+    if not reason:
+        raise ValueError(f"{key}.range: requires a 'range_reason' (why these bounds)")
+    return lo, hi, reason
+
+
+def _check_ranges(params: "PlantParams") -> None:
+    """Every plausible range inside its field's accepted range (a sampled vehicle must be
+    a valid vehicle at either bound)."""
+    for key, (lo, hi, _why) in params.ranges.items():
+        *path, name = key.split(".")
+        obj = params
+        for part in path:
+            obj = getattr(obj, part)
+        meta = next(f.metadata for f in fields(obj) if f.name == name)
+        a, b = meta.get("range", (-math.inf, math.inf))
+        if not (a <= lo and hi <= b):
+            raise ValueError(f"{key}.range = [{lo:g}, {hi:g}] leaves the accepted range "
+                             f"[{a}, {b}] {meta.get('unit', '')}".rstrip())
+
+
+def _build_section(section: str, cls, raw: Any, tags, notes, extra: Optional[dict] = None,
+                   ranges: Optional[Dict[str, tuple]] = None):
     if not isinstance(raw, Mapping):
         raise ValueError(f"{section}: missing section (fields: {', '.join(_field_names(cls))})")
     names = _field_names(cls)
@@ -313,7 +365,7 @@ def _build_section(section: str, cls, raw: Any, tags, notes, extra: Optional[dic
     if unknown:
         raise ValueError(f"{section}: unknown field(s) {', '.join(map(str, unknown))}; "
                          f"accepted: {', '.join(names)}")
-    kwargs = {n: _unpack_tagged(section, n, raw[n], tags, notes) for n in names}
+    kwargs = {n: _unpack_tagged(section, n, raw[n], tags, notes, ranges) for n in names}
     if extra:
         kwargs.update(extra)
     return cls(**kwargs)
@@ -335,21 +387,26 @@ def params_from_dict(doc: Mapping[str, Any]) -> PlantParams:
                              f"{', '.join(top[:-1])}")
     tags: Dict[str, str] = {}
     notes: Dict[str, str] = {}
+    ranges: Dict[str, tuple] = {}
     kind = doc["battery_kind"]
     if kind not in BATTERY_KINDS:
         raise ValueError(f"battery_kind = {kind!r}; accepted: {', '.join(BATTERY_KINDS)}")
     inv = _unpack_tagged("top", "inverter_model", doc["inverter_model"], tags, notes)
-    secs = {s: _build_section(s, cls, doc[s], tags, notes) for s, cls in _SECTIONS.items()}
+    secs = {s: _build_section(s, cls, doc[s], tags, notes, ranges=ranges)
+            for s, cls in _SECTIONS.items()}
     braw = doc["battery"]
     if not isinstance(braw, Mapping) or "charge" not in braw:
         raise ValueError("battery: missing section or its 'charge' sub-section (fields: "
                          f"{', '.join(_field_names(ChargeLimits))})")
-    charge = _build_section("battery.charge", ChargeLimits, braw["charge"], tags, notes)
+    charge = _build_section("battery.charge", ChargeLimits, braw["charge"], tags, notes,
+                            ranges=ranges)
     bcls = LiIonParams if kind == "liion" else LeadAcidParams
     battery = _build_section("battery", bcls, {k: v for k, v in braw.items() if k != "charge"},
-                             tags, notes, extra={"charge": charge})
-    return PlantParams(name=str(doc["name"]), battery_kind=kind, inverter_model=inv,
-                       battery=battery, tags=tags, notes=notes, **secs)
+                             tags, notes, extra={"charge": charge}, ranges=ranges)
+    params = PlantParams(name=str(doc["name"]), battery_kind=kind, inverter_model=inv,
+                         battery=battery, tags=tags, notes=notes, ranges=ranges, **secs)
+    _check_ranges(params)
+    return params
 
 
 def load_params(path: Union[str, Path]) -> PlantParams:
