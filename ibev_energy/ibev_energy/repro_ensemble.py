@@ -220,6 +220,10 @@ def dimensions(sets: Mapping[str, Tuple[str, Any]], names: Optional[Sequence[str
                              f"{hi:g}; accepted min <= max")
         if name in cli:
             raise ValueError(f"--ensemble-range {name}: given twice; accepted once")
+        if name.startswith("integration."):
+            raise ValueError(f"--ensemble-range {name}: a numerical setting (the floor runs "
+                             f"halve it), not a vehicle parameter; accepted a vehicle, motor, "
+                             f"gear, shaft or battery parameter")
         holders = [p for _path, p in sets.values() if name in p.tags]
         if not holders:
             params = next(iter(sets.values()))[1]
@@ -428,7 +432,8 @@ def wilson_interval(k: int, n: int, confidence: float = CONFIDENCE) -> Tuple[flo
     den = 1.0 + z * z / n
     mid = (p + z * z / (2 * n)) / den
     half = z * math.sqrt(p * (1.0 - p) / n + z * z / (4.0 * n * n)) / den
-    return max(0.0, mid - half), min(1.0, mid + half)
+    # exact bounds at the ends (rounding would leave 1 - 1e-16 at k = n)
+    return (0.0 if k == 0 else max(0.0, mid - half)), (1.0 if k == n else min(1.0, mid + half))
 
 
 def spearman(x: Sequence[float], y: Sequence[float]) -> Tuple[float, float]:
@@ -439,6 +444,20 @@ def spearman(x: Sequence[float], y: Sequence[float]) -> Tuple[float, float]:
         return float("nan"), float("nan")
     res = spearmanr(x, y)
     return float(res.statistic), float(res.pvalue)
+
+
+def claim_kinds(claim: str) -> Tuple[str, ...]:
+    """Battery kinds of the plants a claim's runs use: only a parameter ranged on one of
+    them can drive it (a lead-acid resistance does not reach a lithium-ion comparison)."""
+    from ibev_energy.reproduce import CLAIM_SETS
+
+    cname = claim.split("/", 1)[0]
+    if cname in CLAIM_SETS:
+        first, second, _p = CLAIM_SETS[cname]
+        models = tuple(first) + tuple(second)
+    else:  # the two further percentages compare the four IBEV models
+        models = ("IMK-1", "IMK-2", "IMK-3", "IMK-4")
+    return tuple(sorted({catalogue.chemistry_of(catalogue.plant_of(m)) for m in models}))
 
 
 def summarise(outcomes: Sequence[Mapping[str, Mapping[str, Any]]], u: np.ndarray,
@@ -460,7 +479,9 @@ def summarise(outcomes: Sequence[Mapping[str, Mapping[str, Any]]], u: np.ndarray
         ``{claim: {n, n_available, holds, holds_frac, holds_ci, direction,
         direction_frac, direction_ci, verdicts, effect_pct (per point), effect_median_pct,
         effect_min_pct, effect_max_pct, spearman {dim: {rho, p}}, drivers [dim, ...]}}``.
-        Points without a verdict (n/a) are left out of the fractions and counted.
+        Points without a verdict (n/a) are left out of the fractions and counted;
+        ``spearman`` holds the dimensions ranged on a battery kind the claim's runs use
+        (:func:`claim_kinds`).
     """
     claims = list(outcomes[0]) if outcomes else []
     out: Dict[str, Dict[str, Any]] = {}
@@ -474,7 +495,10 @@ def summarise(outcomes: Sequence[Mapping[str, Mapping[str, Any]]], u: np.ndarray
         fin = [i for i, e in enumerate(effects) if e is not None]
         ev = np.array([effects[i] for i in fin], dtype=float)
         corr = {}
+        kinds = claim_kinds(c)
         for j, d in enumerate(dims):
+            if not any(b[0] in kinds for b in d.bounds):
+                continue  # not a parameter of any run of this claim
             rho, p = spearman(u[fin, j], ev) if fin else (float("nan"), float("nan"))
             corr[d.name] = {"rho": rho, "p": p}
         ranked = sorted((nm for nm in corr if math.isfinite(corr[nm]["rho"])),
@@ -512,7 +536,7 @@ def fig_fractions(stats: Mapping[str, Mapping[str, Any]], path: str, title: str 
                                 (-0.15, "direction", "holds at least in direction", "s")):
         f = np.array([stats[c][f"{key}_frac"] for c in names], dtype=float)
         ci = np.array([stats[c][f"{key}_ci"] for c in names], dtype=float)
-        err = np.vstack([f - ci[:, 0], ci[:, 1] - f])
+        err = np.clip(np.vstack([f - ci[:, 0], ci[:, 1] - f]), 0.0, None)  # rounding
         ax.errorbar(f, y + off, xerr=np.nan_to_num(err), fmt=mk, ms=4, capsize=2, label=label)
     ax.set_yticks(y)
     ax.set_yticklabels(names, fontsize=7)
@@ -531,7 +555,7 @@ def fig_drivers(stats: Mapping[str, Mapping[str, Any]], u: np.ndarray,
                 dims: Sequence[Dimension], path: str, title: str = "",
                 claims: Sequence[str] = DRIVER_PLOT_CLAIMS) -> str:
     """Effect size of each claim against its top driver (the driver's value on the first
-    member that ranges it), with the paper's figure dashed."""
+    member that ranges it), the paper's figure in the corner."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -556,9 +580,9 @@ def fig_drivers(stats: Mapping[str, Mapping[str, Any]], u: np.ndarray,
             ax.plot(np.arange(eff.size), eff, "o", ms=4)
             ax.set_xlabel("vehicle (no driver: effect or parameters constant)", fontsize=8)
             ax.set_title(c, fontsize=8)
-        if st.get("paper_pct") is not None:
-            ax.axhline(float(st["paper_pct"]), ls="--", lw=0.8, color="k", label="paper")
-        ax.axhline(0.0, lw=0.5, color="grey")
+        if st.get("paper_pct") is not None:  # as text: a line at it would flatten ours
+            ax.text(0.02, 0.95, f"paper: {float(st['paper_pct']):g} % less",
+                    transform=ax.transAxes, fontsize=7, va="top")
         ax.set_ylabel("ours, % less", fontsize=8)
         ax.tick_params(labelsize=7)
     for ax in list(axes.flat)[len(claims):]:

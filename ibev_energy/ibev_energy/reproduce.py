@@ -7,6 +7,11 @@
 * ``DIR/reproduction.json`` - the same numbers, keyed by section, model, profile, index,
 * ``DIR/figures/*.png`` - Fig. 7-, 8- and 9-like figures from our runs.
 
+``--ensemble N`` adds section 8: the claims on N vehicles sampled within the plausible
+ranges of the assumed parameters (:mod:`ibev_energy.repro_ensemble`; its runs are a sweep
+in ``DIR/ensemble_runs``, on ``--scheduler tcp://HOST:PORT`` when given), its figures in
+``DIR/figures/ensemble``; ``--only ensemble`` writes that section alone.
+
 Nothing in it is written by hand: every paper value comes from ``ibev_msgs_py.paper`` and
 is labelled "paper"; every other number is computed in this run and labelled "ours".
 Where we cannot reproduce a printed number the report shows what we get and why
@@ -1310,7 +1315,8 @@ def vehicle_sections(results: Dict[str, JobResult], profiles: Sequence[str], veh
 
 def build_report(out_dir: str, profiles: Sequence[str] = PROFILES, jobs: int = 2,
                  quiet: bool = False, results: Optional[Dict[str, JobResult]] = None,
-                 vehicles: Sequence[str] = VEHICLES) -> dict:
+                 vehicles: Sequence[str] = VEHICLES, ensemble=None,
+                 only: Optional[str] = None) -> dict:
     """Run everything and write ``report.md``, ``reproduction.json`` and ``figures/``.
 
     Parameters
@@ -1327,12 +1333,16 @@ def build_report(out_dir: str, profiles: Sequence[str] = PROFILES, jobs: int = 2
         Pre-computed run results keyed ``<vehicle>/<run>`` (tests); skips the runs.
     vehicles : sequence of str
         Vehicle families (``catalogue.VEHICLE_FAMILIES``); every section runs on each.
+    ensemble : repro_ensemble.EnsembleConfig, optional
+        Also the claims across sampled vehicles (section 8, ``ensemble`` in the JSON).
+    only : {"ensemble"}, optional
+        Only that section (no other runs).
 
     Returns
     -------
     dict
         The JSON document written: ``meta``, ``summary``, ``vehicles`` (``{vehicle:
-        {section key: data}}``) and ``runs``.
+        {section key: data}}``), ``runs`` and, with ``ensemble``, ``ensemble``.
     """
     bad = [p for p in profiles if p not in PROFILES]
     if bad or not profiles:
@@ -1343,6 +1353,13 @@ def build_report(out_dir: str, profiles: Sequence[str] = PROFILES, jobs: int = 2
                          + ", ".join(catalogue.VEHICLE_FAMILIES))
     for v in vehicles:
         catalogue.accepted("vehicles", v, catalogue.VEHICLE_FAMILIES)
+    if only not in (None, "ensemble"):
+        raise ValueError(f"--only: {only!r}; accepted: ensemble")
+    if only == "ensemble" and ensemble is None:
+        raise ValueError("--only ensemble: needs --ensemble N")
+    if ensemble is not None:
+        from ibev_energy import repro_ensemble
+        repro_ensemble.prepare(ensemble)  # a bad range or name fails before any run
     t0 = time.perf_counter()
 
     def say(msg: str) -> None:
@@ -1351,6 +1368,8 @@ def build_report(out_dir: str, profiles: Sequence[str] = PROFILES, jobs: int = 2
             sys.stderr.flush()
 
     os.makedirs(out_dir, exist_ok=True)
+    if only == "ensemble":
+        results, vehicles = {}, []
     if results is None:
         jobs_list = plan(profiles, vehicles)
         say(f"[ibev-reproduce] {len(jobs_list)} runs on {jobs} worker(s)")
@@ -1361,6 +1380,21 @@ def build_report(out_dir: str, profiles: Sequence[str] = PROFILES, jobs: int = 2
                    for v in vehicles}
     runs = {k: {"ok": r.ok, "error": r.error, "fields": r.fields, "report": r.report,
                 "derived": r.derived, "wall_s": r.wall_s} for k, r in sorted(results.items())}
+    ens = None
+    if ensemble is not None:
+        from ibev_energy import repro_ensemble
+        say(f"[ibev-reproduce] ensemble: {ensemble.n} vehicles around {ensemble.vehicle}, "
+            f"seed {ensemble.seed}")
+        nominal = (_vehicle_results(results, ensemble.vehicle)
+                   if tuple(ensemble.profiles) == tuple(profiles) else None)
+        try:
+            ens = repro_ensemble.run_ensemble(ensemble, out_dir, os.path.join(fig_dir,
+                                              "ensemble"), "figures/ensemble", quiet=quiet,
+                                              nominal_results=nominal)
+        except Exception as exc:  # the rest of the report stands
+            ens = _unavailable("ensemble", "8. The claims across plausible vehicles "
+                               "(ensemble)", f"{type(exc).__name__}: {exc}")
+            ens["data"]["failed_runs"] = [f"ensemble: {type(exc).__name__}: {exc}"]
     doc = {
         "meta": {"generated_utc": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
                  "git": _git_rev(), "profiles": list(profiles), "vehicles": list(vehicles),
@@ -1372,10 +1406,14 @@ def build_report(out_dir: str, profiles: Sequence[str] = PROFILES, jobs: int = 2
                      per_vehicle.items()},
         "runs": runs,
     }
+    if ens is not None:
+        doc["ensemble"] = ens["data"]
+        doc["meta"]["ensemble_seed"] = ensemble.seed
     md = ["# IBEV paper reproduction report (generated)", "",
           f"Generated by `ibev-reproduce` at {doc['meta']['generated_utc']} (git "
-          f"{doc['meta']['git']}), profiles {', '.join(profiles)}, vehicles "
-          f"{', '.join(vehicles)}. Paper: R. Ristiana et al., "
+          f"{doc['meta']['git']}), profiles {', '.join(profiles)}, "
+          + (f"vehicles {', '.join(vehicles)}" if vehicles else "only the ensemble section "
+             "(--only ensemble)") + ". Paper: R. Ristiana et al., "
           "IEEE Access 7 (2019), DOI 10.1109/ACCESS.2019.2941001. 'paper' marks a printed "
           "value, 'ours' a value computed in this run; no paper value is shown as ours. "
           "Verdicts: reproduced (within print precision), not reproduced, not reproducible "
@@ -1388,9 +1426,10 @@ def build_report(out_dir: str, profiles: Sequence[str] = PROFILES, jobs: int = 2
           "own tests; ibev_plant/MODELS.md). Machine-readable: reproduction.json. The rules: "
           "`ibev_energy/repro_verdict.py`.", ""]
     counts: Dict[str, Dict[str, Dict[str, int]]] = {}
-    md += ["## Summary", ""] + summary_lines(per_vehicle, counts) + [""]
+    if per_vehicle:
+        md += ["## Summary", ""] + summary_lines(per_vehicle, counts) + [""]
     doc["summary"] = {"verdict_counts": counts}
-    keys = list(next(iter(per_vehicle.values())).keys())
+    keys = list(next(iter(per_vehicle.values())).keys()) if per_vehicle else []
     for key in keys:
         title = next((secs[key]["title"] for secs in per_vehicle.values()
                       if secs[key]["title"] != key), key)
@@ -1400,8 +1439,12 @@ def build_report(out_dir: str, profiles: Sequence[str] = PROFILES, jobs: int = 2
             # one heading level down inside a vehicle
             md += [("#" + line) if line.startswith("### ") else line for line in secs[key]["md"]]
             md.append("")
+    if ens is not None:
+        md += [f"## {ens['title']}", ""] + ens["md"] + [""]
     failed = [k for k, r in results.items() if not r.ok]
-    doc["meta"]["failed_runs"] = sorted(failed)
+    doc["meta"]["failed_runs"] = sorted(failed) + (
+        ["ensemble/" + f for f in ens["data"].get("failed_runs", [])] if ens is not None
+        else [])
     doc["meta"]["wall_s"] = time.perf_counter() - t0
     md += ["## Runs", "",
            f"{len(results)} runs, {len(failed)} failed"
@@ -1417,6 +1460,11 @@ def build_report(out_dir: str, profiles: Sequence[str] = PROFILES, jobs: int = 2
     return doc
 
 
+def _ensemble_default_n() -> int:
+    from ibev_energy.repro_ensemble import DEFAULT_N
+    return DEFAULT_N
+
+
 def parse_args(argv=None) -> argparse.Namespace:
     ap = argparse.ArgumentParser(prog="ibev-reproduce", description=__doc__.split("\n\n")[0])
     ap.add_argument("--out", required=True, help="output directory")
@@ -1427,7 +1475,56 @@ def parse_args(argv=None) -> argparse.Namespace:
                          + ",".join(VEHICLES) + ", side by side)")
     ap.add_argument("--jobs", type=int, default=2, help="worker processes (default 2)")
     ap.add_argument("--quiet", action="store_true", help="no progress on stderr")
+    ens = ap.add_argument_group("ensemble: the claims across plausible vehicles")
+    ens.add_argument("--ensemble", type=int, metavar="N", default=None, nargs="?",
+                     const=_ensemble_default_n(),
+                     help="also sample N vehicles within the plausible ranges of the assumed "
+                          "values and report how often each claim holds (N default "
+                          f"{_ensemble_default_n()})")
+    ens.add_argument("--ensemble-seed", type=int, default=None,
+                     help="seed of the sample (default 0, printed in the report)")
+    ens.add_argument("--ensemble-method", default="lhs", help="lhs (default) or random")
+    ens.add_argument("--ensemble-profiles", default=None,
+                     help="profiles each sampled vehicle runs (default: --profiles)")
+    ens.add_argument("--ensemble-vehicle", default=catalogue.DEFAULT_VEHICLE,
+                     help="vehicle family sampled around (its files carry the ranges; "
+                          f"default {catalogue.DEFAULT_VEHICLE})")
+    ens.add_argument("--ensemble-params", default=None,
+                     help="comma-separated parameters to sample (default: every ranged one)")
+    ens.add_argument("--ensemble-range", action="append", default=[], metavar="NAME=LO:HI",
+                     help="range of a parameter, replacing the file's (repeatable)")
+    ens.add_argument("--ensemble-floor", default="nominal",
+                     help="significance floor from the nominal vehicle's halved-sub-step runs "
+                          "(nominal, default) or each vehicle's own (each: twice the runs)")
+    ens.add_argument("--scheduler", default=None, metavar="tcp://HOST:PORT",
+                     help="run the ensemble on that Dask cluster (default: a LocalCluster "
+                          "of --jobs workers)")
+    ens.add_argument("--only", default=None, choices=("ensemble",),
+                     help="only this section (no other runs)")
     return ap.parse_args(argv)
+
+
+def ensemble_config(args: argparse.Namespace, profiles: Sequence[str]):
+    """The :class:`repro_ensemble.EnsembleConfig` of the options (None without
+    ``--ensemble``); ``ValueError`` naming the option, the value and what is accepted."""
+    from ibev_energy import repro_ensemble as E
+
+    if args.ensemble is None:
+        for opt in ("ensemble_seed", "ensemble_profiles", "ensemble_params", "scheduler"):
+            if getattr(args, opt) is not None:
+                raise ValueError(f"--{opt.replace('_', '-')}: given without --ensemble N")
+        if args.ensemble_range:
+            raise ValueError("--ensemble-range: given without --ensemble N")
+        return None
+    eprof = (profiles if args.ensemble_profiles is None else
+             [p.strip() for p in args.ensemble_profiles.split(",") if p.strip()])
+    names = (None if args.ensemble_params is None else
+             tuple(n.strip() for n in args.ensemble_params.split(",") if n.strip()))
+    return E.EnsembleConfig(
+        n=args.ensemble, seed=E.DEFAULT_SEED if args.ensemble_seed is None else args.ensemble_seed,
+        method=args.ensemble_method, profiles=tuple(eprof), vehicle=args.ensemble_vehicle,
+        params=names, ranges=tuple(E.parse_range(r) for r in args.ensemble_range),
+        floor=args.ensemble_floor, scheduler=args.scheduler, jobs=args.jobs)
 
 
 def main(argv=None) -> int:
@@ -1439,8 +1536,9 @@ def main(argv=None) -> int:
     try:
         if args.jobs < 1:
             raise ValueError(f"--jobs must be >= 1, got {args.jobs}")
+        ens = ensemble_config(args, profiles)
         doc = build_report(args.out, profiles=profiles, jobs=args.jobs, quiet=args.quiet,
-                           vehicles=vehicles)
+                           vehicles=vehicles, ensemble=ens, only=args.only)
     except ValueError as exc:
         sys.stderr.write(f"ibev-reproduce: error: {exc}\n")
         return 2
