@@ -309,8 +309,8 @@ def _unpack_tagged(section: str, name: str, entry: Any, tags: Dict[str, str],
 
 
 def _unpack_range(key: str, entry: Mapping[str, Any], tag: str) -> Tuple[float, float, str]:
-    """The ``range: [lo, hi]`` and ``range_reason`` of one entry, checked against its value
-    (the field's own accepted range is checked once the section is built)."""
+    """The ``range: [lo, hi]`` and ``range_reason`` of one entry (checked against the value
+    and the field's accepted range once the value itself passed: :func:`_check_ranges`)."""
     if tag != "assumed":
         raise ValueError(f"{key}.range: given on a {tag!r} value; accepted only on 'assumed' "
                          f"values (a printed, derived or fitted number is not a choice)")
@@ -324,13 +324,6 @@ def _unpack_range(key: str, entry: Mapping[str, Any], tag: str) -> Tuple[float, 
     lo, hi = (float(v) for v in raw)
     if lo > hi:
         raise ValueError(f"{key}.range = [{lo:g}, {hi:g}]: min > max; accepted lo <= hi")
-    value = entry["value"]
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise ValueError(f"{key}.range: the value {value!r} is not a number; accepted a range "
-                         f"only on numeric values")
-    if not lo <= float(value) <= hi:
-        raise ValueError(f"{key}.range = [{lo:g}, {hi:g}] does not contain the value "
-                         f"{value!r}; accepted a range with lo <= value <= hi")
     reason = str(entry.get("range_reason", "") or "").strip()
     if not reason:
         raise ValueError(f"{key}.range: requires a 'range_reason' (why these bounds)")
@@ -338,13 +331,17 @@ def _unpack_range(key: str, entry: Mapping[str, Any], tag: str) -> Tuple[float, 
 
 
 def _check_ranges(params: "PlantParams") -> None:
-    """Every plausible range inside its field's accepted range (a sampled vehicle must be
-    a valid vehicle at either bound)."""
+    """Every plausible range contains its value and lies inside its field's accepted range
+    (a sampled vehicle must be a valid vehicle at either bound)."""
     for key, (lo, hi, _why) in params.ranges.items():
         *path, name = key.split(".")
         obj = params
         for part in path:
             obj = getattr(obj, part)
+        value = getattr(obj, name)
+        if not lo <= float(value) <= hi:
+            raise ValueError(f"{key}.range = [{lo:g}, {hi:g}] does not contain the value "
+                             f"{value!r}; accepted a range with lo <= value <= hi")
         meta = next(f.metadata for f in fields(obj) if f.name == name)
         a, b = meta.get("range", (-math.inf, math.inf))
         if not (a <= lo and hi <= b):
