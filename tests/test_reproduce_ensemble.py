@@ -180,9 +180,7 @@ def test_bad_options_exit_2_with_one_message(tmp_path, capsys, argv, match):
     import re
 
     from ibev_energy.reproduce import main
-    assert main(["--out", str(tmp_path / "r"), "--only", "ensemble", "--quiet"] + argv) == 2 \
-        if argv[0] == "--ensemble" and "--ensemble-seed" not in argv else \
-        main(["--out", str(tmp_path / "r"), "--quiet"] + argv) == 2
+    assert main(["--out", str(tmp_path / "r"), "--only", "ensemble", "--quiet"] + argv) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and re.search(match, err[0]), err
     assert not (tmp_path / "r" / "report.md").exists()  # nothing ran

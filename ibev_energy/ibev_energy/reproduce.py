@@ -1543,8 +1543,12 @@ def main(argv=None) -> int:
         sys.stderr.write(f"ibev-reproduce: error: {exc}\n")
         return 2
     if doc["meta"]["failed_runs"]:
-        sys.stderr.write(f"ibev-reproduce: {len(doc['meta']['failed_runs'])} run(s) failed: "
-                         + ", ".join(doc["meta"]["failed_runs"]) + "\n")
+        failed = doc["meta"]["failed_runs"]
+        shown = 5  # the rest are in the report (an ensemble can fail hundreds at once)
+        sys.stderr.write(f"ibev-reproduce: {len(failed)} run(s) failed: "
+                         + ", ".join(failed[:shown])
+                         + (f" (and {len(failed) - shown} more: report.md)"
+                            if len(failed) > shown else "") + "\n")
         return 1
     return 0
 
