@@ -29,8 +29,8 @@ def test_sampler_is_deterministic_and_stays_inside_the_ranges():
     for i in range(u.shape[0]):
         for kind in ("liion", "leadacid"):
             for name, value in E.point_overrides(dims, u[i], kind).items():
-                d = next(d for d in dims if d.name == name)
-                _k, lo, hi, _nom = next(b for b in d.bounds if b[0] == kind)
+                _k, lo, hi, _nom = next(b for d in dims if d.name == name
+                                        for b in d.bounds if b[0] == kind)
                 assert lo <= value <= hi, (name, kind, value)
 
 
@@ -41,11 +41,15 @@ def test_one_coordinate_is_the_same_quantile_on_both_batteries():
     assert li["vehicle.m_v_kg"] == la["vehicle.m_v_kg"]  # the same car
     assert "battery.r_d_ohm" in li and "battery.r_d_ohm" not in la
     assert "battery.r_00_ohm" in la and "battery.r_00_ohm" not in li
-    q = next(d for d in dims if d.name == "battery.charge.i_charge_max_a")
-    j = dims.index(q)
-    (_a, lo1, hi1, _n1), (_b, lo2, hi2, _n2) = q.bounds
-    assert (li[q.name] - lo1) / (hi1 - lo1) == pytest.approx(u[0, j])
-    assert (la[q.name] - lo2) / (hi2 - lo2) == pytest.approx(u[0, j])
+    # each pack's charge acceptance is its own dimension
+    q = [d for d in dims if d.name == "battery.charge.i_charge_max_a"]
+    assert [d.label for d in q] == ["battery.charge.i_charge_max_a[liion]",
+                                    "battery.charge.i_charge_max_a[leadacid]"]
+    for d, got in zip(q, (li, la)):
+        _k, lo, hi, _n = d.bounds[0]
+        assert (got[d.name] - lo) / (hi - lo) == pytest.approx(u[0, dims.index(d)])
+    m = next(d for d in dims if d.name == "vehicle.m_v_kg")
+    assert [b[0] for b in m.bounds] == ["liion", "leadacid"]
 
 
 def test_the_plan_does_not_depend_on_workers_and_floors_follow_the_mode():
@@ -105,6 +109,7 @@ def test_summary_fractions_and_drivers_on_constructed_outcomes():
 def test_a_parameter_of_the_other_battery_is_never_a_driver():
     u = np.linspace(0.1, 0.9, 6)[:, None]
     dims = _dims(["battery.r_00_ohm"], kinds=("leadacid",))
+    assert dims[0].label == "battery.r_00_ohm[leadacid]"
     outcomes = [{"flexible_vs_rigid_SMK/E4_Wh": {"effect_pct": float(x), "verdict": "holds",
                                                  "paper_pct": 9.8}} for x in u[:, 0]]
     st = E.summarise(outcomes, u, dims)["flexible_vs_rigid_SMK/E4_Wh"]

@@ -4,8 +4,10 @@ The vehicle family's parameter files give some ``assumed`` values a plausible ra
 (``range: [lo, hi]`` with a ``range_reason``, :mod:`ibev_plant.params`). The ensemble draws
 ``N`` points in the unit cube of those parameters (seeded, Latin hypercube or uniform:
 :func:`ibev_energy.sweep_spec.unit_sample`); coordinate ``u`` of a parameter becomes
-``lo + u (hi - lo)`` in every member file that ranges it, so the lithium-ion and lead-acid
-cars of one point are the same car with its own battery. Each point runs the Table 2 runs
+``lo + u (hi - lo)`` in the member files that range it, so the lithium-ion and lead-acid
+cars of one point are the same car with its own battery: the vehicle, motor, gear and shaft
+parameters are shared, and each battery parameter is a dimension per battery kind (the
+lead-acid pack's charge acceptance does not follow the lithium-ion pack's). Each point runs the Table 2 runs
 the claims section uses (:func:`ibev_energy.repro_runs.plan`) as one sweep
 (:func:`ibev_energy.sweep.run_sweep`: Dask, resumable, rows in grid order, parameters
 overridden by name through :mod:`ibev_energy.overrides`), and
@@ -38,7 +40,7 @@ METHODS = ("lhs", "random")
 #: Where the significance floor of each point comes from: the nominal vehicle's
 #: halved-sub-step runs (``nominal``) or the point's own (``each``, twice the runs).
 FLOOR_MODES = ("nominal", "each")
-DEFAULT_N = 16
+DEFAULT_N = 32
 DEFAULT_SEED = 0
 CONFIDENCE = 0.95
 #: Drivers named per claim (largest |Spearman rho| first).
@@ -73,6 +75,13 @@ class Dimension:
     name: str
     bounds: Tuple[Tuple[str, float, float, float], ...]
     reason: str
+
+    @property
+    def label(self) -> str:
+        """The name, with the battery kind for a battery parameter (one dimension each)."""
+        if self.name.startswith("battery.") and len(self.bounds) == 1:
+            return f"{self.name}[{self.bounds[0][0]}]"
+        return self.name
 
     def value(self, u: float, kind: str) -> Optional[float]:
         """The parameter at unit coordinate ``u`` on a ``kind`` vehicle (None: not ranged)."""
@@ -270,9 +279,11 @@ def dimensions(sets: Mapping[str, Tuple[str, Any]], names: Optional[Sequence[str
             else:
                 continue
             bounds.append((kind, float(lo), float(hi), _nominal(params, name)))
-            if why not in reasons:
-                reasons.append(why)
-        dims.append(Dimension(name, tuple(bounds), "; ".join(reasons)))
+            reasons.append(why)
+        if name.startswith("battery."):  # two packs: independent properties
+            dims += [Dimension(name, (b,), why) for b, why in zip(bounds, reasons)]
+        else:
+            dims.append(Dimension(name, tuple(bounds), "; ".join(dict.fromkeys(reasons))))
     return tuple(dims)
 
 
@@ -500,7 +511,7 @@ def summarise(outcomes: Sequence[Mapping[str, Mapping[str, Any]]], u: np.ndarray
             if not any(b[0] in kinds for b in d.bounds):
                 continue  # not a parameter of any run of this claim
             rho, p = spearman(u[fin, j], ev) if fin else (float("nan"), float("nan"))
-            corr[d.name] = {"rho": rho, "p": p}
+            corr[d.label] = {"rho": rho, "p": p}
         ranked = sorted((nm for nm in corr if math.isfinite(corr[nm]["rho"])),
                         key=lambda nm: -abs(corr[nm]["rho"]))
         counts: Dict[str, int] = {}
@@ -551,6 +562,10 @@ def fig_fractions(stats: Mapping[str, Mapping[str, Any]], path: str, title: str 
     return path
 
 
+def _unit(claim: str) -> str:
+    return "% faster SOC fall" if claim == "soc_leadacid_faster" else "% less"
+
+
 def fig_drivers(stats: Mapping[str, Mapping[str, Any]], u: np.ndarray,
                 dims: Sequence[Dimension], path: str, title: str = "",
                 claims: Sequence[str] = DRIVER_PLOT_CLAIMS) -> str:
@@ -564,7 +579,7 @@ def fig_drivers(stats: Mapping[str, Mapping[str, Any]], u: np.ndarray,
     ncol = 3
     nrow = max(1, math.ceil(len(claims) / ncol))
     fig, axes = plt.subplots(nrow, ncol, figsize=(11.0, 3.2 * nrow), squeeze=False)
-    by_name = {d.name: (j, d) for j, d in enumerate(dims)}
+    by_name = {d.label: (j, d) for j, d in enumerate(dims)}
     for ax, c in zip(axes.flat, claims):
         st = stats[c]
         eff = np.array([np.nan if e is None else e for e in st["effect_pct"]], dtype=float)
@@ -573,7 +588,7 @@ def fig_drivers(stats: Mapping[str, Mapping[str, Any]], u: np.ndarray,
             kind, lo, hi, _nom = d.bounds[0]
             x = lo + u[:, j] * (hi - lo)
             ax.plot(x, eff, "o", ms=4)
-            rho = st["spearman"][d.name]["rho"]
+            rho = st["spearman"][d.label]["rho"]
             ax.set_xlabel(f"{d.name} ({kind})", fontsize=8)
             ax.set_title(f"{c}\nrho = {rho:+.2f}", fontsize=8)
         else:
@@ -581,9 +596,9 @@ def fig_drivers(stats: Mapping[str, Mapping[str, Any]], u: np.ndarray,
             ax.set_xlabel("vehicle (no driver: effect or parameters constant)", fontsize=8)
             ax.set_title(c, fontsize=8)
         if st.get("paper_pct") is not None:  # as text: a line at it would flatten ours
-            ax.text(0.02, 0.95, f"paper: {float(st['paper_pct']):g} % less",
+            ax.text(0.02, 0.95, f"paper: {float(st['paper_pct']):g} {_unit(c)}",
                     transform=ax.transAxes, fontsize=7, va="top")
-        ax.set_ylabel("ours, % less", fontsize=8)
+        ax.set_ylabel(f"ours, {_unit(c)}", fontsize=8)
         ax.tick_params(labelsize=7)
     for ax in list(axes.flat)[len(claims):]:
         ax.axis("off")
@@ -627,8 +642,9 @@ def section_ensemble(config: EnsembleConfig, dims: Sequence[Dimension], u: np.nd
     md = [
         f"{config.n} vehicles sampled around `{config.vehicle}` ({config.method}, seed "
         f"{config.seed}) within the plausible ranges of its assumed values (the `range` and "
-        f"`range_reason` of the parameter files); the same coordinate of a parameter is used "
-        f"in both member files (one car, its own battery). Each vehicle runs the Table 2 "
+        f"`range_reason` of the parameter files); a vehicle, motor, gear or shaft parameter "
+        f"takes the same value in both member files (one car), each pack's parameters are "
+        f"their own dimensions (`[liion]`, `[leadacid]`). Each vehicle runs the Table 2 "
         f"runs of the profiles {', '.join(config.profiles)} (controller redesigned on the "
         f"vehicle, as in the report), and section 4's rules decide each claim; the "
         f"significance floor comes from "
@@ -644,7 +660,7 @@ def section_ensemble(config: EnsembleConfig, dims: Sequence[Dimension], u: np.nd
         "",
     ]
     md += md_table(["parameter", "nominal", "range (per member)", "reason"],
-                   [[d.name, " / ".join(f"{_fmt(b[3], 4)}" for b in d.bounds),
+                   [[d.label, " / ".join(f"{_fmt(b[3], 4)}" for b in d.bounds),
                      " / ".join(f"{b[0]}: [{_fmt(b[1], 4)}, {_fmt(b[2], 4)}]" for b in d.bounds),
                      d.reason] for d in dims])
     md += ["", "Claims:", ""]
@@ -684,12 +700,11 @@ def section_ensemble(config: EnsembleConfig, dims: Sequence[Dimension], u: np.nd
                    "profiles": list(config.profiles), "vehicle": config.vehicle,
                    "floor": config.floor, "scheduler": config.scheduler,
                    "jobs": config.jobs, "confidence": CONFIDENCE},
-        "dimensions": [{"name": d.name, "reason": d.reason,
+        "dimensions": [{"name": d.name, "label": d.label, "reason": d.reason,
                         "bounds": [{"battery_kind": b[0], "lo": b[1], "hi": b[2],
                                     "nominal": b[3]} for b in d.bounds]} for d in dims],
         "points": [{"u": [float(x) for x in u[i]],
-                    "values": {k: {d.name: d.value(float(u[i, j]), k)
-                                   for j, d in enumerate(dims) if d.value(0.0, k) is not None}
+                    "values": {k: point_overrides(dims, u[i], k)
                                for k in sorted({b[0] for d in dims for b in d.bounds})},
                     "claims": dict(outcomes[i])} for i in range(u.shape[0])],
         "nominal_claims": dict(nominal) if nominal else None,
