@@ -549,15 +549,20 @@ def fig_fractions(stats: Mapping[str, Mapping[str, Any]], path: str, title: str 
         ci = np.array([stats[c][f"{key}_ci"] for c in names], dtype=float)
         err = np.clip(np.vstack([f - ci[:, 0], ci[:, 1] - f]), 0.0, None)  # rounding
         ax.errorbar(f, y + off, xerr=np.nan_to_num(err), fmt=mk, ms=4, capsize=2, label=label)
+    for yi, c in zip(y, names):
+        if not stats[c]["n_available"]:
+            ax.text(0.5, yi, "n/a (no vehicle has a verdict)", fontsize=7, ha="center",
+                    va="center", color="grey")
     ax.set_yticks(y)
     ax.set_yticklabels(names, fontsize=7)
     ax.set_xlim(-0.02, 1.02)
     ax.set_xlabel(f"fraction of sampled vehicles ({CONFIDENCE:.0%} Wilson interval)")
     ax.grid(axis="x", alpha=0.3)
-    ax.legend(fontsize=7, loc="lower right")
+    # below the axes: inside, it would cover a claim's point
+    ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.06), ncol=2)
     ax.set_title(title, fontsize=9)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    fig.savefig(path, dpi=110, bbox_inches="tight")
     plt.close(fig)
     return path
 
