@@ -7,8 +7,8 @@ The vehicle family's parameter files give some ``assumed`` values a plausible ra
 ``lo + u (hi - lo)`` in the member files that range it, so the lithium-ion and lead-acid
 cars of one point are the same car with its own battery: the vehicle, motor, gear and shaft
 parameters are shared, and each battery parameter is a dimension per battery kind (the
-lead-acid pack's charge acceptance does not follow the lithium-ion pack's). Each point runs the Table 2 runs
-the claims section uses (:func:`ibev_energy.repro_runs.plan`) as one sweep
+lead-acid pack's charge acceptance does not follow the lithium-ion pack's). Each point runs
+the Table 2 runs the claims section uses (:func:`ibev_energy.repro_runs.plan`) as one sweep
 (:func:`ibev_energy.sweep.run_sweep`: Dask, resumable, rows in grid order, parameters
 overridden by name through :mod:`ibev_energy.overrides`), and
 :func:`ibev_energy.reproduce.section_claims` gives each point's verdicts with the report's own
