@@ -1450,7 +1450,9 @@ def build_report(out_dir: str, profiles: Sequence[str] = PROFILES, jobs: int = 2
            f"{len(results)} runs, {len(failed)} failed"
            + (": " + "; ".join(f"{k}: {results[k].error}" for k in sorted(failed))
               if failed else "")
-           + f". Wall time {doc['meta']['wall_s']:.0f} s (runs {t_runs:.0f} s).", ""]
+           + f". Wall time {doc['meta']['wall_s']:.0f} s (runs {t_runs:.0f} s)"
+           + (f"; the ensemble's {ens['data'].get('n_runs', 0)} runs are in section 8"
+              if ens is not None else "") + ".", ""]
     with open(os.path.join(out_dir, "report.md"), "w", encoding="utf-8") as fh:
         fh.write("\n".join(md) + "\n")
     with open(os.path.join(out_dir, "reproduction.json"), "w", encoding="utf-8") as fh:
