@@ -25,7 +25,7 @@ from __future__ import annotations
 import math
 import os
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple
 
 import numpy as np
@@ -330,33 +330,31 @@ def plan_runs(config: EnsembleConfig, dims: Sequence[Dimension], u: np.ndarray,
     kinds: Dict[str, str] = {}
     cycles: Dict[str, str] = {}
 
+    def kind_of(job) -> str:
+        path = job.fields["vehicle"]
+        if path not in kinds:
+            kinds[path] = ov.load_vehicle(path).battery_kind
+        return kinds[path]
+
     def scenario(job, extra: Mapping[str, float]):
         f = dict(job.fields)
         prof = f.pop("profile")
         if prof not in cycles:
             cycles[prof] = resolve_cycle(prof)
-        path = f["vehicle"]
-        if path not in kinds:
-            kinds[path] = ov.load_vehicle(path).battery_kind
-        given = dict(f.pop("overrides", ()))
+        given = dict(f.pop("overrides", ()))  # a floor run's halved sub-steps
         given.update(extra)
-        return Scenario(cycle=cycles[prof], overrides=tuple(given.items()), **f), kinds[path]
+        return Scenario(cycle=cycles[prof], overrides=tuple(given.items()), **f)
 
     out: List[PlannedRun] = []
     order = sorted(jobs, key=lambda j: j.key)  # a fixed grid order
     if with_nominal:
-        for j in order:
-            sc, _k = scenario(j, {})
-            out.append(PlannedRun(-1, j.key[len(prefix):], sc))
+        out += [PlannedRun(-1, j.key[len(prefix):], scenario(j, {})) for j in order]
     for i in range(u.shape[0]):
         for j in order:
             if j.group == "floor" and config.floor != "each":
                 continue
-            path = j.fields["vehicle"]
-            if path not in kinds:
-                kinds[path] = ov.load_vehicle(path).battery_kind
-            sc, _k = scenario(j, point_overrides(dims, u[i], kinds[path]))
-            out.append(PlannedRun(i, j.key[len(prefix):], sc))
+            extra = point_overrides(dims, u[i], kind_of(j))
+            out.append(PlannedRun(i, j.key[len(prefix):], scenario(j, extra)))
     return out
 
 
