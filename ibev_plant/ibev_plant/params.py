@@ -303,7 +303,11 @@ def _unpack_tagged(section: str, name: str, entry: Any, tags: Dict[str, str],
         raise ValueError(f"{key}: tag {tag!r} requires a 'source'")
     tags[key] = tag
     notes[key] = str(entry.get("reason") or entry.get("source"))
-    if ranges is not None and ("range" in entry or "range_reason" in entry):
+    if "range" in entry or "range_reason" in entry:
+        if ranges is None:
+            raise ValueError(f"{key}.range: not accepted here; accepted on the numeric "
+                             f"fields of the motor, gear, shaft, vehicle, battery and "
+                             f"integration sections")
         ranges[key] = _unpack_range(key, entry, tag)
     return entry["value"]
 

@@ -69,3 +69,10 @@ def test_range_only_on_assumed_values_and_reason_needs_a_range():
     doc["vehicle"]["c_d"] = {k: v for k, v in doc["vehicle"]["c_d"].items() if k != "range"}
     with pytest.raises(ValueError, match=r"vehicle\.c_d\.range_reason: given without 'range'"):
         params_from_dict(copy.deepcopy(doc))
+
+
+def test_a_range_on_the_inverter_model_is_refused():
+    doc = _doc()
+    doc["inverter_model"] = dict(doc["inverter_model"], range=[0, 1], range_reason="why")
+    with pytest.raises(ValueError, match=r"top\.inverter_model\.range: not accepted here"):
+        params_from_dict(doc)
