@@ -1,6 +1,7 @@
 """Suite-wide guards for every package's tests.
 
-* Every process a test starts inherits ``IBEV_TEST_SESSION`` (a token of this pytest run).
+* Every process a test starts inherits ``IBEV_TEST_SESSION`` (a token of this pytest run,
+  of each worker in a parallel run: ``scripts/test.sh`` runs the suite on pytest-xdist).
   After each test, any live process still carrying the token is a survivor: the test gets
   a teardown error naming it, and the survivor is killed so the next test starts clean.
 * The run holds a ROS domain of its own (``ROS_DOMAIN_ID`` of this process, locked as
@@ -36,6 +37,9 @@ _session_domain = []
 
 def pytest_configure(config):
     os.environ.setdefault(SESSION_KEY, uuid.uuid4().hex)
+    worker = os.environ.get("PYTEST_XDIST_WORKER")
+    if worker:  # a worker of a parallel run: its own token, or it would kill its sibling's
+        os.environ[SESSION_KEY] = f"{os.environ[SESSION_KEY]}-{worker}"
     # Started as a background job of a non-interactive shell (nohup, `&`), this process
     # ignores SIGINT, and an ignored signal stays ignored in every child: run_cycle.sh could
     # not trap the SIGINT a test sends it. Children get the default disposition instead.
