@@ -100,3 +100,17 @@ def run_script(ros_env, tmp_path):
         return ScriptRun(child, out)
 
     return run
+
+
+@pytest.fixture
+def heavy_vehicle(tmp_path):
+    """A copy of the lithium-ion vehicle file with the mass 900 kg instead of 700 kg (its
+    plausible range widened to hold it: a value outside its own range is refused)."""
+    from ibev_plant.params import DATA_DIR
+    text = (DATA_DIR / "molina_itb3_liion.yaml").read_text()
+    line = next(ln for ln in text.splitlines() if ln.strip().startswith("m_v_kg: {value: 700.0"))
+    assert "range: [600.0, 850.0]" in line
+    heavy = tmp_path / "heavy.yaml"
+    heavy.write_text(text.replace(line, line.replace("value: 700.0", "value: 900.0")
+                                  .replace("range: [600.0, 850.0]", "range: [600.0, 1000.0]")))
+    return heavy

@@ -9,16 +9,12 @@ import pytest
 from ibev_msgs_py import procs
 
 ROOT = Path(__file__).resolve().parents[1]
-VEHICLE = ROOT / "config" / "molina_itb3_liion.yaml"
 
 
 @pytest.mark.ros
 @pytest.mark.slow
-def test_vehicle_file_reaches_plant_and_design_model(tmp_path, run_script):
-    text = VEHICLE.read_text()
-    assert "m_v_kg: {value: 700.0" in text
-    heavy = tmp_path / "heavy.yaml"
-    heavy.write_text(text.replace("m_v_kg: {value: 700.0", "m_v_kg: {value: 900.0", 1))
+def test_vehicle_file_reaches_plant_and_design_model(tmp_path, run_script, heavy_vehicle):
+    heavy = heavy_vehicle
     overrides = tmp_path / "params.yaml"
     overrides.write_text(f"/**/plant:\n  ros__parameters:\n    params_path: {heavy}\n")
     out = tmp_path / "run"

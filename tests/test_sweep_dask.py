@@ -302,12 +302,10 @@ def test_a_spec_does_not_mix_with_the_axis_options(tmp_path, capsys):
     assert "--spec: not accepted with --models" in capsys.readouterr().err
 
 
-def test_vehicle_option_runs_one_run_on_a_vehicle_file(tmp_path, capsys):
+def test_vehicle_option_runs_one_run_on_a_vehicle_file(heavy_vehicle, capsys):
     from ibev_energy import sim_cli
     from ibev_plant.params import DATA_DIR
-    text = (DATA_DIR / "molina_itb3_liion.yaml").read_text()
-    heavy = tmp_path / "heavy.yaml"
-    heavy.write_text(text.replace("m_v_kg: {value: 700.0", "m_v_kg: {value: 900.0"))
+    heavy = heavy_vehicle
 
     def run(*extra):
         assert sim_cli.main(["--model", "IMK-1", "--cycle", "flat", "--json", "--quiet",
