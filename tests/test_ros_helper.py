@@ -127,7 +127,7 @@ def test_light_subscription_reads_bytes_and_falls_back_to_rclpy():
     from sensor_msgs.msg import JointState
 
     from ibev_msgs_py import cdr
-    from ibev_msgs_py.ros import _light_reader
+    from ibev_msgs_py.ros.node import _light_reader
 
     got = []
     on_raw = _light_reader(JointState, "sensor_msgs/msg/JointState", got.append)
@@ -151,7 +151,7 @@ def test_exit_timer_ends_a_process_stuck_holding_the_gil(hang):
     nothing once disarmed."""
     script = (
         "import ctypes, sys, time\n"
-        "from ibev_msgs_py.ros import _exit_timer\n"
+        "from ibev_msgs_py.ros.teardown import _exit_timer\n"
         "disarm = _exit_timer(7, 0.3)\n"
         "assert disarm is not None\n"
         f"if {hang}:\n"
