@@ -150,7 +150,7 @@ def ros_nodes(ros_context):
 @pytest.mark.ros
 def test_plant_watchdog_sim_safe_step_then_fault(ros_nodes, spin_until):
     """sim: commands for steps 0..9, then none: step 10 is integrated with the safe command,
-    its plant/energy (stamped t_11) goes out, the node ends with watchdog_fault set."""
+    its plant/energy (stamped t_11) goes out, the node ends with watchdog.fault set."""
     from geometry_msgs.msg import Vector3Stamped
     from sensor_msgs.msg import JointState
 
@@ -188,8 +188,8 @@ def test_plant_watchdog_sim_safe_step_then_fault(ros_nodes, spin_until):
     spin_until(ex, plant.done.done, "the watchdog to end the plant")
     spin_until(ex, lambda: len(energies) >= 11, "the safe step's plant/energy")
     ex.shutdown()
-    assert plant.failure is None and plant.watchdog_fault is not None
-    assert "after step 10" in plant.watchdog_fault and plant.watchdog_trips == 1
+    assert plant.failure is None and plant.watchdog.fault is not None
+    assert "after step 10" in plant.watchdog.fault and plant.watchdog.trips == 1
     assert answered == list(range(10))
     assert core.applied == [0.25] * 10 + [COAST_U_C]
     assert energies[-1] == 11 * dt_ns
@@ -227,18 +227,18 @@ def test_plant_watchdog_realtime_coasts_then_recovers(ros_nodes, spin_until):
         pub.publish(convert.command_to_msg(samples[-1], u, u, 0.0))
 
     spin_until(ex, lambda: samples, "the plant's first sample")
-    assert plant.watchdog_trips == 0
+    assert plant.watchdog.trips == 0
     send(0.4)
     spin_until(ex, lambda: core.applied and core.applied[-1] == 0.4, "the command applied")
-    spin_until(ex, lambda: plant.watchdog_tripped, "the watchdog trip")
+    spin_until(ex, lambda: plant.watchdog.tripped, "the watchdog trip")
     n_trip = len(core.applied)
     spin_until(ex, lambda: len(core.applied) >= n_trip + 5, "five coasting ticks")
     assert core.applied[n_trip:n_trip + 5] == [COAST_U_C] * 5
     send(0.7)
     spin_until(ex, lambda: core.applied[-1] == 0.7, "control again")
     ex.shutdown()
-    assert not plant.watchdog_tripped and plant.watchdog_trips == 1
-    assert plant.watchdog_fault is None and not plant.done.done()  # realtime keeps running
+    assert not plant.watchdog.tripped and plant.watchdog.trips == 1
+    assert plant.watchdog.fault is None and not plant.done.done()  # realtime keeps running
 
 
 @pytest.mark.ros

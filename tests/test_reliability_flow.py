@@ -183,7 +183,7 @@ class Run:
         self.failures = {n: node.failure for n, node in self.nodes.items() if node.failure}
         self.report = json.loads((self.run_dir / "report.json").read_text())
         print(f"\n{self.run_dir.name}: loop {self.loop_s:.2f} s, monitor {self.monitor_s:.2f} s, "
-              f"{self.plant.flow_summary()}; acks sent {self.monitor.acks_sent}; missing "
+              f"{self.plant.flow.summary()}; acks sent {self.monitor.acks_sent}; missing "
               f"{self.report['missing_steps']} {self.report.get('missing_by_topic')}")
         return self
 
@@ -229,17 +229,17 @@ def test_with_flow_control_the_slow_monitor_loses_nothing(flow_run, offline):
     # the monitor set the pace: the plant held steps for it, never more than the window
     # ahead, and the monitor's stall held one step for longer than the command watchdog
     p = r.plant
-    assert p.flow_dropped is None and p.ack_holds > 0
-    assert p.ack_wait_max_s > WATCHDOG_S
-    assert p.watchdog_trips == 0 and p.watchdog_fault is None
-    assert r.n_steps - 1 - p.acked_k <= p.ack_window  # the last step went out on an ack
+    assert p.flow.dropped is None and p.flow.holds > 0
+    assert p.flow.wait_max_s > WATCHDOG_S
+    assert p.watchdog.trips == 0 and p.watchdog.fault is None
+    assert r.n_steps - 1 - p.flow.acked_k <= p.flow.window_steps  # the last went out on an ack
     assert r.monitor.acks_sent >= r.n_steps // 10 - 1
 
 
 def test_without_flow_control_the_same_monitor_loses_steps(noflow_run, flow_run):
     r, rep = noflow_run, noflow_run.report
     assert r.finished and r.failures == {} and not r.monitor_alive
-    assert r.plant.ack_window == 0 and r.plant.ack_holds == 0
+    assert r.plant.flow.window_steps == 0 and r.plant.flow.holds == 0
     # the monitor took its first step after the loop's last: 600 steps behind, far more
     # than the depth (100) of its readers' history
     assert r.monitor.energy_taken < r.n_steps
@@ -257,8 +257,8 @@ def test_plant_does_not_deadlock_when_the_monitor_disappears(base, flow_run):
     assert r.failures == {} and r.monitor_destroyed
     p = r.plant
     assert p.k == r.n_steps - 1  # every step, to the end of the cycle
-    assert p.flow_dropped is not None and "has no publisher any more" in p.flow_dropped
-    assert p.watchdog_trips == 0
+    assert p.flow.dropped is not None and "has no publisher any more" in p.flow.dropped
+    assert p.watchdog.trips == 0
     # the destroyed monitor wrote an incomplete report (its destroy_node)
     assert r.report["complete"] is False and r.report["stopped"] == "signal"
     assert KILL_AT - 1 <= r.report["last_step"] < r.n_steps - 1

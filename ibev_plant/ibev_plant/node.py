@@ -86,8 +86,10 @@ from ibev_msgs_py import catalogue, contract, convert
 from ibev_msgs_py.validate import Rejected, decode
 from ibev_msgs_py.ros import (IbevNode, TIME_MODES, matched_pubs, matched_subs,
                               param, run_nodes, validate_fields)
+from ibev_plant.flow_control import FlowControl
 from ibev_plant.integrate import COAST_U_C
 from ibev_plant.latency import LatencyRecorder, format_line
+from ibev_plant.watchdog import CommandWatchdog
 
 CHEMISTRIES = ("auto",) + catalogue.BATTERY_KINDS
 #: Exit status of the ``plant`` console script when the watchdog ended a sim run.
@@ -302,23 +304,11 @@ class PlantNode(IbevNode):
         # input checks: origin 0 in sim; realtime: t0_ns, known once the plant started
         self.make_input_guard(self.dt_ns, 0 if p.time_mode == "sim" else None,
                               exact=p.time_mode == "sim")
-        # watchdog: monotonic time of the last valid command (None: not armed yet)
         self.safe_u = COAST_U_C
-        self._wd_last_valid_s: Optional[float] = None
-        self.watchdog_tripped = False
-        self.watchdog_trips = 0
-        self.watchdog_fault: Optional[str] = None
+        self.watchdog = CommandWatchdog(p.watchdog_timeout_s)
         self._grade_held = 0.0
-        # flow control (sim): newest step whose plant/energy the monitor acknowledged
-        self.ack_window = p.ack_window_steps if p.time_mode == "sim" else 0
-        self.acked_k = -1
-        self._ack_hold: Optional[int] = None  # step held back for the monitor
-        self._ack_wait_since_s = 0.0
-        self._ack_progress_s = 0.0
-        self.ack_holds = 0  # how often a step was held
-        self.ack_wait_s = 0.0  # total wall time held
-        self.ack_wait_max_s = 0.0  # longest hold
-        self.flow_dropped: Optional[str] = None  # why flow control was dropped (None: it is not)
+        self.flow = FlowControl(p.ack_window_steps if p.time_mode == "sim" else 0,
+                                p.ack_timeout_s)
         # realtime: built here, off the start's critical path; its origin is set at the start
         self.latency: Optional[LatencyRecorder] = (
             LatencyRecorder(self.dt_ns, settle_steps=int(round(LATENCY_SETTLE_S * 1e9
@@ -343,7 +333,7 @@ class PlantNode(IbevNode):
                                    light=True)
                           if p.use_grade else None)
         self.sub_ack = (self.sub(Header, contract.ENERGY_ACK, self._on_ack)
-                        if self.ack_window else None)
+                        if self.flow.on else None)
         checks = [(f"a publisher of {contract.COMMAND}", matched_pubs(self.sub_cmd, 1))]
         for name, count in parse_expect(p.expect).items():
             pub = self.pub_clock if name == contract.CLOCK else self.pubs[name]
@@ -354,7 +344,7 @@ class PlantNode(IbevNode):
                            matched_pubs(self.sub_grade, 1)))
         if self.sub_ack is not None:
             checks.append((f"a publisher of {contract.ENERGY_ACK} (ack_window_steps "
-                           f"{self.ack_window})", matched_pubs(self.sub_ack, 1)))
+                           f"{self.flow.window_steps})", matched_pubs(self.sub_ack, 1)))
         if p.time_mode == "sim" and p.max_steps == 0:
             checks.append((f"{contract.PROFILE_END} (the last step)",
                            lambda: self.end_stamp_ns is not None))
@@ -394,11 +384,7 @@ class PlantNode(IbevNode):
         except Rejected as rej:
             self.inputs.reject(contract.ENERGY_ACK, rej)
             return
-        if k - 1 <= self.acked_k:
-            return  # not newer (a newer one supersedes an older one: not an error)
-        self.acked_k = k - 1
-        self._ack_progress_s = time.monotonic()
-        if self._ack_hold is not None and not self._ack_blocks(self._ack_hold):
+        if self.flow.ack(k - 1, time.monotonic()):
             self._release_hold()
 
     @property
@@ -452,7 +438,7 @@ class PlantNode(IbevNode):
             period_s = min(0.1, max(0.005, p.watchdog_timeout_s / 10.0))
             self.create_timer(period_s, self.guard(self._on_watchdog),
                               clock=Clock(clock_type=ClockType.STEADY_TIME))
-        if self.ack_window:
+        if self.flow.on:
             period_s = min(0.05, max(0.005, p.ack_timeout_s / 10.0))
             self.create_timer(period_s, self.guard(self._on_ack_timer),
                               clock=Clock(clock_type=ClockType.STEADY_TIME))
@@ -520,18 +506,18 @@ class PlantNode(IbevNode):
         else:
             grade = 0.0
         u, self.pending_u = self.pending_u, None
-        go_on = not self._is_last(self.k) and not self._ack_blocks(self.k + 1)
+        go_on = not self._is_last(self.k) and not self.flow.blocks(self.k + 1)
         self._integrate(u, grade, defer_energy=go_on)
         if self._is_last(self.k):
             self._end()
-        elif self._ack_blocks(self.k + 1):
-            self._hold(self.k + 1)
+        elif self.flow.blocks(self.k + 1):
+            self.flow.hold(self.k + 1, time.monotonic())
         else:
             self._publish_step(self.k + 1)
 
     def _on_tick(self) -> None:
         grade = self.grades.pop(self._stamp(self.k), 0.0) if self.sub_grade is not None else 0.0
-        if self.watchdog_tripped:
+        if self.watchdog.tripped:
             self._integrate(self.safe_u, grade, hold=False)
         else:
             self._integrate(self.u_valid, grade)
@@ -548,89 +534,62 @@ class PlantNode(IbevNode):
                   flush=True)
         self.get_logger().info(f"end after step {self.k}: {self.rejected} command(s) rejected, "
                                f"{self.stale} stale")
-        if self.ack_window:
-            self.get_logger().info(self.flow_summary())
+        if self.flow.on:
+            self.get_logger().info(self.flow.summary())
         self.finish()
 
-    # -- flow control (sim) --------------------------------------------------------
-    def flow_summary(self) -> str:
-        """One line: window, holds, time held, dropped or not."""
-        state = f"dropped ({self.flow_dropped})" if self.flow_dropped else "on to the end"
-        return (f"flow control: window {self.ack_window} steps, {self.ack_holds} step(s) held "
-                f"for the energy monitor, {self.ack_wait_s:.3g} s in total (longest "
-                f"{self.ack_wait_max_s:.3g} s); {state}")
-
-    def _ack_blocks(self, k: int) -> bool:
-        """Step ``k`` must wait: more than the window ahead of the monitor's ack."""
-        return bool(self.ack_window) and self.flow_dropped is None and \
-            k - self.acked_k > self.ack_window
-
-    def _hold(self, k: int) -> None:
-        self._ack_hold = k
-        self._ack_wait_since_s = time.monotonic()
-        self.ack_holds += 1
-
+    # -- flow control (sim; ibev_plant.flow_control) -------------------------------
     def _release_hold(self) -> None:
-        k, self._ack_hold = self._ack_hold, None
         now = time.monotonic()
-        self.ack_wait_s += now - self._ack_wait_since_s
-        self.ack_wait_max_s = max(self.ack_wait_max_s, now - self._ack_wait_since_s)
-        if self._wd_last_valid_s is not None:
-            # the wait was for the monitor, not for a command: the watchdog starts afresh
-            self._wd_last_valid_s = max(self._wd_last_valid_s, now)
+        k = self.flow.release(now)
+        self.watchdog.restart(now)  # the wait was for the monitor, not for a command
         self._publish_step(k)
 
     def _drop_flow_control(self, reason: str) -> None:
-        self.flow_dropped = reason
+        self.flow.dropped = reason
         self.get_logger().warning(
             f"flow control dropped at step {self.k + 1}: {reason}; going on without waiting "
             "for the energy monitor (a slow monitor may now lose steps; its report counts "
             "them)")
-        if self._ack_hold is not None:
+        if self.flow.held_k is not None:
             self._release_hold()
 
     def _on_ack_timer(self) -> None:
         """Steady timer: drop flow control when the monitor is gone or stopped acking."""
-        if self.flow_dropped is not None or self.k < 0:
+        if self.flow.dropped is not None or self.k < 0:
             return
         if self.sub_ack.get_publisher_count() == 0:
             self._drop_flow_control(f"{contract.ENERGY_ACK} has no publisher any more (the "
                                     "energy monitor is gone)")
             return
-        if self._ack_hold is None:
-            return
-        quiet_s = time.monotonic() - max(self._ack_wait_since_s, self._ack_progress_s)
-        if quiet_s > self.params.ack_timeout_s:
+        quiet_s = self.flow.stalled_s(time.monotonic())
+        if quiet_s is not None:
             self._drop_flow_control(
-                f"step {self._ack_hold} held {quiet_s:.3g} s without {contract.ENERGY_ACK} "
+                f"step {self.flow.held_k} held {quiet_s:.3g} s without {contract.ENERGY_ACK} "
                 f"progress (ack_timeout_s {self.params.ack_timeout_s:g}; newest ack: step "
-                f"{self.acked_k})")
+                f"{self.flow.acked_k})")
 
-    # -- watchdog ------------------------------------------------------------------
+    # -- watchdog (ibev_plant.watchdog) ----------------------------------------------
     def _watchdog_feed(self) -> None:
         """A valid command arrived: (re)arm; in realtime, leave the safe command."""
-        now = time.monotonic()
-        if self.watchdog_tripped and self.watchdog_fault is None:
-            self.watchdog_tripped = False
-            self.get_logger().info(
-                f"valid commands again at step {self.k} after "
-                f"{now - self._wd_last_valid_s:.3g} s: back under control")
-        self._wd_last_valid_s = now
+        quiet_s = self.watchdog.feed(time.monotonic())
+        if quiet_s is not None:
+            self.get_logger().info(f"valid commands again at step {self.k} after "
+                                   f"{quiet_s:.3g} s: back under control")
 
     def _on_watchdog(self) -> None:
-        """Wall timer: trip when no valid command came for ``watchdog_timeout_s``."""
+        """Steady timer: trip when no valid command came for ``watchdog_timeout_s``."""
         p = self.params
-        if self._wd_last_valid_s is None or self.watchdog_tripped or self.k < 0:
+        if self.k < 0:
             return
         if p.time_mode == "sim" and self.pending_u is not None:
             return  # the command of step k is here (waiting for its grade): not a command fault
-        if self._ack_hold is not None:
+        if self.flow.held_k is not None:
             return  # step k+1 is held for the energy monitor: no command is due
-        quiet_s = time.monotonic() - self._wd_last_valid_s
-        if quiet_s <= p.watchdog_timeout_s:
+        quiet_s = self.watchdog.overdue_s(time.monotonic())
+        if quiet_s is None:
             return
-        self.watchdog_tripped = True
-        self.watchdog_trips += 1
+        self.watchdog.trip()
         self.get_logger().warning(
             f"no valid command for {quiet_s:.3g} s after step {self.k} (watchdog_timeout_s "
             f"{p.watchdog_timeout_s:g}): applying the safe command (coast)")
@@ -639,7 +598,7 @@ class PlantNode(IbevNode):
         stamp = self._stamp(self.k)
         grade = self.grades.pop(stamp, self._grade_held) if self.sub_grade is not None else 0.0
         self._integrate(self.safe_u, grade, hold=False)
-        self.watchdog_fault = (f"watchdog: no valid command for {quiet_s:.3g} s after step "
+        self.watchdog.fault = (f"watchdog: no valid command for {quiet_s:.3g} s after step "
                                f"{self.k}; step {self.k} integrated with the safe command "
                                f"(coast), run incomplete")
         self.get_logger().error(f"stopped after step {self.k} by the watchdog (safe command "
@@ -653,7 +612,6 @@ class PlantNode(IbevNode):
             self.destroy_publisher(self.pubs.pop(name))
         self.finish()
 
-
 def main(args: Optional[List[str]] = None) -> None:
     """Console script ``plant``: exit 0 at the end of the cycle or on SIGINT/SIGTERM, 1 if the
     node failed, 2 for a parameter error, :data:`WATCHDOG_EXIT_STATUS` (3) when the watchdog
@@ -666,7 +624,7 @@ def main(args: Optional[List[str]] = None) -> None:
         return made[-1]
 
     def status(rc: int) -> int:
-        return WATCHDOG_EXIT_STATUS if rc == 0 and made and made[0].watchdog_fault else rc
+        return WATCHDOG_EXIT_STATUS if rc == 0 and made and made[0].watchdog.fault else rc
 
     sys.exit(run_nodes([factory], args=args if args is not None else sys.argv, process=True,
                        final_status=status, exit_process=True))
