@@ -512,10 +512,58 @@ def design_lqi(lin: Any, q_diag: Optional[Sequence[float]] = None, r: Optional[f
         raise ValueError(f"dt_s: {dt_s} s, accepted > 0")
     if law not in ("dlqr", "sampled"):
         raise ValueError(f"law: {law!r}, accepted 'dlqr' or 'sampled'")
-    n = dm.n_states
-    notes: List[str] = []
-    excluded: List[Tuple[str, str]] = []
+    red = _reduce(dm)
+    basis = red.T[:, red.kept]
+    kept_labels = tuple(red.labels[j] for j in red.kept)
+    rule, q, r, notes, scale_info = _weights(dm, basis, kept_labels, q_diag, r, weights)
+    A_z, B_z = red.augmented(red.kept)
+    try:
+        K_z = _solve_lqr(A_z, B_z, np.diag(q), r)
+    except (np.linalg.LinAlgError, ValueError) as exc:
+        raise ValueError(f"model {dm.model!r}: ARE (33) failed on the design coordinates "
+                         f"{list(kept_labels)}: {exc}") from exc
+    poles = np.linalg.eigvals(A_z - B_z @ K_z[None, :])
+    K_zd, poles_d, poles_sc = _sampled_law(dm, red, K_z, q, r, dt_s, law, notes)
+    m = len(red.kept)
+    if red.excluded:
+        notes.append("ARE solved on the stabilisable part; excluded states/directions get "
+                     "zero gain: " + "; ".join(s for s, _ in red.excluded))
+    return LqiDesign(
+        model=dm.model, mode=dm.output_kind, source=dm.source, state_names=dm.state_names,
+        kept=kept_labels, basis=basis, excluded=tuple(red.excluded), q_diag=q, r=r, K_z=K_z,
+        K_x=basis @ K_zd[:m], K_i=float(K_zd[m]), K_zd=K_zd,
+        K_x_continuous=basis @ K_z[:m], K_i_continuous=float(K_z[m]), law=law,
+        C=dm.C.copy(), x_op=dm.x_op.copy(), u_op=dm.u_op, poles=poles,
+        poles_discrete=poles_d, poles_sampled_continuous=poles_sc, dt_s=float(dt_s),
+        speed_to_output=(float(dm.speed_to_output) if np.isfinite(dm.speed_to_output)
+                         else None),
+        notes=tuple(notes) + dm.notes, weights=rule, scales=tuple(scale_info))
 
+
+@dataclass(frozen=True)
+class _Reduction:
+    """Design coordinates of a model: basis ``T`` (physical where possible), its labels,
+    the model in it (``At``, ``Bt``, ``Ct``), the kept coordinates and why the others went."""
+
+    T: np.ndarray
+    labels: List[str]
+    At: np.ndarray
+    Bt: np.ndarray
+    Ct: np.ndarray
+    kept: List[int]
+    excluded: List[Tuple[str, str]]
+
+    def augmented(self, idx: Sequence[int]) -> Tuple[np.ndarray, np.ndarray]:
+        """The LQI-augmented (A_z, B_z) of coordinates ``idx`` plus the integrator."""
+        return augment(self.At[np.ix_(idx, idx)], self.Bt[idx], self.Ct[idx])
+
+
+def _reduce(dm: LinearModel) -> _Reduction:
+    """Steps (1)-(3) of :func:`design_lqi`: rigid directions out by a change of basis, the
+    producer's flagged integrators out, then pure integrators that leave an uncontrollable
+    mode with ``Re >= 0`` in the augmented system."""
+    n = dm.n_states
+    excluded: List[Tuple[str, str]] = []
     N = rigid_directions(dm.A, dm.C)
     T, labels = design_basis(dm.state_names, N)
     for k in range(N.shape[1]):
@@ -525,8 +573,9 @@ def design_lqi(lin: Any, q_diag: Optional[Sequence[float]] = None, r: Optional[f
                          "rigid-body direction: A v = 0 and C v = 0 (moves no other state and "
                          "not the output; with the speed integrator it forms an uncontrollable "
                          "mode at s = 0); eliminated exactly by a change of basis"))
-    At, Bt, Ct = T.T @ dm.A @ T, T.T @ dm.B, dm.C @ T
-    kept = list(range(T.shape[1]))
+    red = _Reduction(T, labels, T.T @ dm.A @ T, T.T @ dm.B, dm.C @ T,
+                     list(range(T.shape[1])), excluded)
+    kept, At, Ct = red.kept, red.At, red.Ct
     for label in dm.excluded:
         if label in labels:
             j = labels.index(label)
@@ -536,15 +585,12 @@ def design_lqi(lin: Any, q_diag: Optional[Sequence[float]] = None, r: Optional[f
                                     "system); dropped, zero gain"))
         # flagged labels inside a rigid direction are handled by the change of basis
 
-    def red(idx):
-        return augment(At[np.ix_(idx, idx)], Bt[idx], Ct[idx])
-
     a_scale = max(np.max(np.abs(At)), 1e-300)
     c_scale = max(np.max(np.abs(Ct)), 1e-300)
     while True:
-        bad = uncontrollable_modes(*red(kept))
+        bad = uncontrollable_modes(*red.augmented(kept))
         if not bad:
-            break
+            return red
         cands = [j for j in kept
                  if abs(At[j, j]) <= 1e-9 * a_scale and abs(Ct[j]) <= 1e-12 * c_scale]
         best, best_left = None, len(bad)
@@ -553,7 +599,7 @@ def design_lqi(lin: Any, q_diag: Optional[Sequence[float]] = None, r: Optional[f
         for size in (1, 2):
             for combo in itertools.combinations(cands, size):
                 trial = [k for k in kept if k not in combo]
-                left = len(uncontrollable_modes(*red(trial)))
+                left = len(uncontrollable_modes(*red.augmented(trial)))
                 if left < best_left:
                     best, best_left = combo, left
             if best is not None:
@@ -571,10 +617,15 @@ def design_lqi(lin: Any, q_diag: Optional[Sequence[float]] = None, r: Optional[f
                              f"{' with ' + ', '.join(others) if others else ''} clears "
                              f"{len(bad) - best_left} uncontrollable mode(s) of the augmented "
                              f"system at s = {[round(z.real, 9) for z in bad]}; zero gain"))
-    m = len(kept)
-    basis = T[:, kept]
-    kept_labels = tuple(labels[j] for j in kept)
 
+
+def _weights(dm: LinearModel, basis: np.ndarray, kept_labels: Sequence[str],
+             q_diag: Optional[Sequence[float]], r: Optional[float],
+             weights: Optional[str]) -> Tuple[str, np.ndarray, float, List[str], List[str]]:
+    """The weight rule of :func:`design_lqi` applied: ``(rule, Q_z diagonal over the kept
+    coordinates + integrator, R_z, notes, scale notes)``."""
+    n, m = dm.n_states, len(kept_labels)
+    notes: List[str] = []
     rule = weights
     if rule is None:
         if q_diag is not None or r is not None:
@@ -633,23 +684,22 @@ def design_lqi(lin: Any, q_diag: Optional[Sequence[float]] = None, r: Optional[f
         raise ValueError(f"r: {r}, accepted R_z > 0")
     if np.any(q < 0) or not np.all(np.isfinite(q)):
         raise ValueError(f"q_diag: {q.tolist()}, accepted finite entries >= 0")
+    return rule, q, r, notes, scale_info
 
-    A_z, B_z = red(kept)
-    try:
-        K_z = _solve_lqr(A_z, B_z, np.diag(q), r)
-    except (np.linalg.LinAlgError, ValueError) as exc:
-        raise ValueError(f"model {dm.model!r}: ARE (33) failed on the design coordinates "
-                         f"{list(kept_labels)}: {exc}") from exc
-    poles = np.linalg.eigvals(A_z - B_z @ K_z[None, :])
-    K_x_c = basis @ K_z[:m]
-    K_i_c = float(K_z[m])
 
+def _sampled_law(dm: LinearModel, red: _Reduction, K_z: np.ndarray, q: np.ndarray, r: float,
+                 dt_s: float, law: str, notes: List[str]
+                 ) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Step (4) at ``dt_s``: the law's gains ``K_zd`` (discrete LQR, or the continuous
+    ``K_z`` sampled), its closed-loop poles and those of the sampled ``K_z``; warnings go
+    to ``notes``."""
+    kept, m = red.kept, len(red.kept)
     # ZOH model of the augmented system at dt_s, integrator by forward Euler:
     # x+ = Ad x + Bd u, xi+ = xi + dt (r - C x)
-    Ad, Bd, _ = zoh(At[np.ix_(kept, kept)], Bt[kept], np.zeros(m), dt_s)
+    Ad, Bd, _ = zoh(red.At[np.ix_(kept, kept)], red.Bt[kept], np.zeros(m), dt_s)
     Phi_z = np.zeros((m + 1, m + 1))
     Phi_z[:m, :m] = Ad
-    Phi_z[m, :m] = -dt_s * Ct[kept]
+    Phi_z[m, :m] = -dt_s * red.Ct[kept]
     Phi_z[m, m] = 1.0
     Gam_z = np.concatenate([Bd, [0.0]]).reshape(-1, 1)
 
@@ -675,20 +725,7 @@ def design_lqi(lin: Any, q_diag: Optional[Sequence[float]] = None, r: Optional[f
     if np.max(np.abs(poles_d)) >= 1.0:
         notes.append(f"WARNING: the {law} law at dt_s = {dt_s} s is unstable on the "
                      f"design model (max |z| = {np.max(np.abs(poles_d)):.4f})")
-    K_x = basis @ K_zd[:m]
-    K_i = float(K_zd[m])
-    if excluded:
-        notes.append("ARE solved on the stabilisable part; excluded states/directions get "
-                     "zero gain: " + "; ".join(s for s, _ in excluded))
-    return LqiDesign(
-        model=dm.model, mode=dm.output_kind, source=dm.source, state_names=dm.state_names,
-        kept=kept_labels, basis=basis, excluded=tuple(excluded), q_diag=q, r=r, K_z=K_z,
-        K_x=K_x, K_i=K_i, K_zd=K_zd, K_x_continuous=K_x_c, K_i_continuous=K_i_c, law=law,
-        C=dm.C.copy(), x_op=dm.x_op.copy(), u_op=dm.u_op, poles=poles,
-        poles_discrete=poles_d, poles_sampled_continuous=poles_sc, dt_s=float(dt_s),
-        speed_to_output=(float(dm.speed_to_output) if np.isfinite(dm.speed_to_output)
-                         else None),
-        notes=tuple(notes) + dm.notes, weights=rule, scales=tuple(scale_info))
+    return K_zd, poles_d, poles_sc
 
 
 #: Tracking time constant of the back-calculation anti-windup of ``lqi`` and ``lqi_ff``, s: per step the
