@@ -251,8 +251,9 @@ def test_without_flow_control_the_same_monitor_loses_steps(noflow_run, flow_run)
         {k: repr(v) for k, v in flow_run.plant.core.energy.items()}
 
 
-def test_plant_does_not_deadlock_when_the_monitor_disappears(base, flow_run):
-    r = Run(base, "killed", flow=True, kill_at=KILL_AT).go()
+def test_plant_does_not_deadlock_when_the_monitor_disappears(base, flow_run, tmp_path):
+    # a run directory of its own per call (pytest --count repeats it on one module)
+    r = Run(base, f"killed-{tmp_path.name}", flow=True, kill_at=KILL_AT).go()
     assert r.finished, "the loop did not finish after the monitor was destroyed"
     assert r.failures == {} and r.monitor_destroyed
     p = r.plant
