@@ -1,72 +1,24 @@
 """``plant`` node: the simulated vehicle, lock-step time master (sim) or wall-timed (realtime).
 
 Thin: parameters -> :class:`PlantNodeParams`, the pure core ``ibev_plant.integrate.Plant``,
-commands in, contract samples out.
+commands in, contract samples out. The stepping of both modes lives here; flow control
+(:mod:`ibev_plant.flow_control`), the command watchdog (:mod:`ibev_plant.watchdog`) and the
+latency record (:mod:`ibev_plant.latency`) are pure bookkeeping the node feeds.
 
-sim mode (lock-step; deterministic)
------------------------------------
-1. Wait (count-based, with a timeout that fails loudly) until every expected subscriber of
-   the plant's topics is matched (``expect`` parameter), the command has a publisher, and
-   ``reference/end`` (latched) said which step is the last.
-2. Step k: publish ``clock`` = t_k, then ``plant/joint_states``, ``plant/battery``,
-   ``plant/motor``, ``plant/vehicle_speed``, ``plant/state`` stamped t_k (one
-   ``Plant.measure()`` per step, as the offline runner).
-3. Wait for ``control/command`` stamped t_k (and ``reference/grade`` t_k with
-   ``use_grade``), integrate t_k -> t_{k+1} with it, publish ``plant/energy`` stamped
-   t_{k+1}; stop after the last step, else go to step k+1.
+* sim (lock-step, deterministic): once every expected reader is matched and
+  ``reference/end`` named the last step, step k publishes ``clock`` = t_k and the samples
+  stamped t_k, waits for ``control/command`` (and ``reference/grade``) stamped t_k,
+  integrates to t_{k+1} and publishes ``plant/energy`` stamped t_{k+1}.
+* realtime: ``plant/start`` (latched) carries t_0; a wall timer at ``rate_hz`` integrates
+  with the latest valid command and publishes the next step's samples on the grid
+  ``t_0 + k * dt_ns``. At the end one ``IBEV_LATENCY {json}`` stdout line.
+* Inputs are validated (:mod:`ibev_msgs_py.validate`); an invalid command for the current
+  step answers it with the held one, so a faulty controller never stalls the lock-step.
+* When the watchdog trips the plant applies :data:`ibev_plant.integrate.COAST_U_C`; a sim
+  run then ends with :data:`WATCHDOG_EXIT_STATUS`, a realtime run coasts until valid
+  commands return.
 
-Flow control (sim, ``ack_window_steps`` W > 0; ``composed plan`` sets it when the energy
-monitor runs): the monitor is outside the lock-step ring, and a reader that falls more than
-the QoS depth (100) behind loses samples. It acknowledges on ``energy/ack`` the stamp of the
-newest ``plant/energy`` it has taken (t_{j+1}: it has step j); the plant publishes step k
-only when k - j <= W, else it holds step k until an ack lets it go. Readiness then also
-waits for a publisher of ``energy/ack``. Never a deadlock: flow control is dropped for the
-rest of the run, with ONE warning, when ``energy/ack`` has no publisher any more (the
-monitor is gone) or the plant has held a step for ``ack_timeout_s`` without ack progress;
-the run then goes on undisturbed (the monitor counts what it loses). The end of the cycle
-never waits (the last step's messages are flushed to every reader at exit). A hold is not
-a command fault: the command watchdog does not run while a step is held and is re-armed
-when the step goes out; the ack timeout runs only while a step is held, i.e. never while
-the plant waits for a command.
-
-realtime mode
--------------
-At the start ``plant/start`` (latched) carries ``t_0``, the wall-clock stamp of step 0;
-then a wall timer at ``rate_hz``: each tick integrates the previous step with the latest
-valid command (whatever its stamp), publishes ``plant/energy``, then the samples of the
-next step stamped ``t_0 + k * dt_ns`` (sample times on the step grid). No ``clock``. (sim:
-``plant/start`` carries 0 before step 0.)
-
-Latency (realtime only; :mod:`ibev_plant.latency`): the steady-clock time just before each
-step's ``plant/joint_states`` is published and the time each valid command is taken (it
-answers the sample whose stamp it carries) feed a constant-memory recorder; at the end of
-the cycle the plant prints ONE stdout line ``IBEV_LATENCY {json}`` (p50/p99/max latency,
-missed periods, period jitter; the same without the first :data:`LATENCY_SETTLE_S`;
-``benchmarks/ros_realtime.py`` reads it from run.log).
-
-Input validation (both modes; :mod:`ibev_msgs_py.validate`): a command with NaN, inf, a
-value out of bounds or outside ``[u_min, u_max]``, and any input with a bad stamp (off the
-grid, stale, duplicated, out of order or ahead of the current step) is rejected and counted
-per topic and reason (``IBEV_INPUTS`` line at exit), one warning per burst; the last valid
-command is kept. An invalid command stamped with the current step answers it with the held
-command, so a faulty controller never stalls the lock-step.
-
-Command watchdog (both modes)
------------------------------
-Armed by the first valid command (slow start-up never trips it). When no valid command has
-arrived for ``watchdog_timeout_s`` of wall time (steady clock; 0 disables it), the plant
-logs ONE warning "no valid command for X s after step k: applying the safe command
-(coast)" and applies :data:`ibev_plant.integrate.COAST_U_C` (zero torque: the drive
-switched off, see its docstring for why this, not a near-zero duty, is the safe command).
-
-* sim: the pending step k is integrated with the safe command, its ``plant/energy``
-  (stamped t_{k+1}) is published, and the node ends marked as a fault: the ``plant`` console
-  script exits with :data:`WATCHDOG_EXIT_STATUS` (3); the run is incomplete.
-* realtime: the plant keeps ticking with the safe command (a real vehicle keeps coasting)
-  until the cycle ends; when valid commands return it logs once and is back under control.
-
-The plant's lines ``end after step k: ...`` and, with flow control, ``flow control: ...``
-say how often and how long it held a step for the monitor.
+docs/ros_runtime.md (time modes, lock-step protocol, watchdog) has the whole protocol.
 """
 
 from __future__ import annotations
