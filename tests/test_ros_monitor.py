@@ -134,6 +134,38 @@ def test_live_report_equals_bag_analysis(tmp_path, ros_domain, namespace):
     assert comparable(again) == rep
 
 
+@pytest.mark.parametrize("late", ["after_the_end", "never"])
+def test_the_last_estimate_after_the_final_books_is_awaited(tmp_path, ros_domain, late):
+    """DDS does not order topics: the last estimate can come after the final plant/energy.
+    The monitor waits for it (bounded by END_GRACE_S); one that never comes is counted."""
+    from ibev_energy.monitor_node import END_GRACE_S
+    spec = SynthSpec(n_steps=60)
+    msgs = list(all_messages(spec))
+    last_ns = (spec.n_steps - 1) * spec.dt_ns
+    i = next(i for i, (tp, m) in enumerate(msgs)
+             if tp == contract.ESTIMATE and convert.stamp_of(m) == last_ns)
+    straggler = msgs.pop(i)
+    h = Harness(ros_domain, tmp_path)
+    try:
+        h.play(msgs)
+        assert not h.mon.done.done()  # the end is here, the last estimate is not
+        t0 = time.monotonic()
+        if late == "after_the_end":
+            h.play([straggler])
+        h.wait(lambda: h.mon.done.done(), "monitor done")
+        waited_s = time.monotonic() - t0
+    finally:
+        h.close()
+    rep = json.loads((tmp_path / "report.json").read_text())
+    assert rep["complete"] is True and rep["steps"] == spec.n_steps
+    if late == "after_the_end":
+        assert rep["missing_steps"] == 0 and "lossless" not in rep
+        assert rep["messages"][contract.ESTIMATE] == spec.n_steps
+    else:
+        assert rep["missing_by_topic"] == {contract.ESTIMATE: 1} and rep["lossless"] is False
+        assert waited_s >= END_GRACE_S
+
+
 def test_bad_messages_counted_live_and_in_bag(tmp_path, ros_domain):
     spec = SynthSpec(n_steps=60)
     dt = spec.dt_ns

@@ -690,6 +690,16 @@ class RunMonitor:
             return False
         return True
 
+    def all_at_end(self) -> bool:
+        """True once every loop topic the run carries has its last step too: the end
+        (:meth:`is_finished`) can arrive before the last sample of another topic, since
+        DDS does not order messages across topics (the final books before the last
+        estimate)."""
+        if self.end_k is None:
+            return False
+        return all(self._last_k.get(t, -1) >= self.end_k for t in LOOP_TOPICS
+                   if self.accepted[t])
+
     def counters(self) -> Dict[str, Any]:
         """Missing/duplicate/rejected counters as of now (see module docstring)."""
         last = self.end_k if self.end_k is not None else self.last_step

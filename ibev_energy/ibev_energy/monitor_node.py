@@ -53,6 +53,7 @@ from __future__ import annotations
 
 import importlib
 import sys
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Dict, Optional
@@ -77,6 +78,9 @@ from ibev_msgs_py.ros import (IbevNode, TIME_MODES, param, qos_profile, run_node
 REALTIME_QUEUE_DEPTH = 1000
 #: Period of the check for the time master's writers (s, steady clock).
 TIME_MASTER_CHECK_S = 0.25
+#: Longest wait (steady clock) after the end of the run for the last step of the other
+#: topics, which can arrive after the final books; what has not come by then is missing.
+END_GRACE_S = 2.0
 #: realtime: the monitor fails when loop messages have waited this long (steady clock) for
 #: ``plant/start``. Assumed: 60 s, the other nodes' default ``ready_timeout_s``.
 START_TIMEOUT_S = 60.0
@@ -281,6 +285,7 @@ class EnergyMonitor(IbevNode):
                   if n == contract.CLOCK or n.startswith("plant/")}
         self._master_subs = [sub for sub in self.subs if sub.topic_name in master]
         self._master_seen = False
+        self._ending_since_s: Optional[float] = None  # the end is here, stragglers awaited
         self._taken = 0  # messages taken (any topic, accepted or not)
         self._taken_when_gone: Optional[int] = None
         self.create_timer(TIME_MASTER_CHECK_S, self.guard(self._check_time_master),
@@ -313,8 +318,8 @@ class EnergyMonitor(IbevNode):
                 self._warn(name, rej)
             elif ack:
                 self._ack(stamp_ns)
-            if check_end and core.is_finished():
-                self._complete()
+            if (check_end or self._ending_since_s is not None) and core.is_finished():
+                self._end_of_run()
 
         return on_raw
 
@@ -336,8 +341,26 @@ class EnergyMonitor(IbevNode):
         if self._taken_when_gone != self._taken:
             self._taken_when_gone = self._taken  # something arrived since: one more period
             return
+        if self.core.is_finished():
+            self._complete()  # the end came; nothing more will
+            return
         self.stop("time master gone")
         self.finish()
+
+    def _end_of_run(self) -> None:
+        """The run reached its end: complete once every topic has its last step, or after
+        :data:`END_GRACE_S` (then the missing ones are counted)."""
+        if self._closed:
+            return
+        now_s = time.monotonic()
+        if self._ending_since_s is None:
+            self._ending_since_s = now_s
+            if not self.core.all_at_end():
+                self.create_timer(0.05, self.guard(self._end_of_run),
+                                  clock=Clock(clock_type=ClockType.STEADY_TIME))
+                return
+        if self.core.all_at_end() or now_s - self._ending_since_s > END_GRACE_S:
+            self._complete()
 
     def _ack(self, stamp_ns: int) -> None:
         """``plant/energy`` stamped ``stamp_ns`` was accepted: ack every ``ack_period_steps``."""

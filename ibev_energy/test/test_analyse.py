@@ -179,6 +179,24 @@ def test_finish_waits_for_final_plant_energy():
     assert mon.is_finished()
 
 
+def test_the_end_can_come_before_the_last_sample_of_another_topic():
+    """DDS does not order topics: the final books can arrive before the last estimate.
+    ``is_finished`` says the run reached its end, ``all_at_end`` that every topic has its
+    last step too."""
+    spec = SynthSpec(n_steps=30)
+    mon = RunMonitor(MonitorConfig(rate_hz=spec.rate_hz))
+    msgs = list(synthetic_run(spec))
+    last = spec.n_steps - 1
+    late = next(i for i, (tp, m) in enumerate(msgs) if tp == contract.ESTIMATE
+                and convert.stamp_of(m) == last * spec.dt_ns)
+    for topic, msg in msgs[:late] + msgs[late + 1:]:
+        mon.feed(topic, msg)
+    assert mon.is_finished() and not mon.all_at_end()
+    assert mon.counters()["missing_by_topic"] == {contract.ESTIMATE: 1}
+    mon.feed(*msgs[late])
+    assert mon.all_at_end() and mon.report(complete=True)["missing_steps"] == 0
+
+
 @pytest.mark.parametrize("with_start", [True, False])
 def test_realtime_origin_is_the_start_else_the_first_stamp(with_start):
     """With ``plant/start`` the origin is its stamp; a foreign bag without one takes the
