@@ -56,6 +56,16 @@ def ros_context(ros_domain):
     rclpy.try_shutdown(context=ctx)
 
 
+@pytest.fixture
+def ros_nodes(ros_context):
+    """``(context, made)``: append the nodes a test builds to ``made``; they are destroyed
+    at the end, before the context shuts down."""
+    made = []
+    yield ros_context, made
+    for n in made:
+        n.destroy_node()
+
+
 def wait_until(executor, cond, what, timeout_s=120.0, each=None):
     """Spin ``executor`` until ``cond()`` holds; AssertionError naming ``what`` after
     ``timeout_s``. ``each`` (optional) runs before every spin (a publisher's next message)."""

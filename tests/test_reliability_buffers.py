@@ -47,15 +47,6 @@ def test_bound_keeps_the_newest_steps_and_counts_the_rest():
 
 
 # --------------------------------------------------------------------- nodes, over DDS
-@pytest.fixture
-def ros_nodes(ros_context):
-    """(context, list of nodes destroyed at the end)."""
-    made = []
-    yield ros_context, made
-    for n in made:
-        n.destroy_node()
-
-
 @pytest.mark.ros
 def test_realtime_controller_fed_references_only_stays_bounded(ros_nodes, spin_until):
     import rclpy

@@ -138,15 +138,6 @@ class CoastRecorder:
         return [0.0 for _ in names]
 
 
-@pytest.fixture
-def ros_nodes(ros_context):
-    """(context, list of nodes destroyed at the end)."""
-    made = []
-    yield ros_context, made
-    for n in made:
-        n.destroy_node()
-
-
 @pytest.mark.ros
 def test_plant_watchdog_sim_safe_step_then_fault(ros_nodes, spin_until):
     """sim: commands for steps 0..9, then none: step 10 is integrated with the safe command,

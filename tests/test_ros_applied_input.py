@@ -35,14 +35,6 @@ def motor_msg(k, u_a, i_m_a, v_b_v=60.0):
     return convert.motor_to_msg(k * DT_NS, i_m_a, K_C * v_b_v * u_a, v_b_v)
 
 
-@pytest.fixture
-def ros_nodes(ros_context):
-    made = []
-    yield ros_context, made
-    for n in made:
-        n.destroy_node()
-
-
 class RecordingFilter:
     """Stand-in estimator core: records predict / update calls (``kalman_im``: it measures
     the motor current)."""
