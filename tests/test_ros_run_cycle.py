@@ -40,8 +40,13 @@ def assert_realtime_run_accounted(rep, latency, stderr):
     summary line count it alike. Lossless cannot be demanded of a wall-clock loop whose
     machine stalls it for a second."""
     assert rep["complete"] is True and rep["last_step"] == 1499, rep["last_step"]
-    assert latency["steps"] == 1500 and latency["commands"] == 1500, latency
     assert rep["duplicate_steps"] == 0
+    # the plant takes a command only within its period, and learns the end from a latched
+    # message: on a stalled machine the last command can come after the plant's last tick,
+    # and the end a few ticks late. Its own record says whether every period was kept.
+    assert latency["steps"] >= 1500 and latency["commands"] <= latency["steps"], latency
+    if latency["missed"] == 0:
+        assert latency["steps"] == 1500 and latency["commands"] == 1500, latency
     n = rep["missing_steps"]
     if latency["max_ms"] < ON_TIME_MS:
         assert n == 0 and "lossless" not in rep, (rep["missing_by_topic"], latency)
