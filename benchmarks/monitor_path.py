@@ -18,7 +18,7 @@ the same messages with the same log times and bytes, and both reports must be id
 
 Messages come from a recorded bag (``--bag RUN/bag``, e.g. from ``ROS_DOMAIN_ID=34
 scripts/run_cycle.sh --cycle flat --mode composed --out /tmp/m_run``) or, by default, from
-the synthetic run of :mod:`ibev_energy.monitor_synth` serialized with rclpy.
+the synthetic run of :mod:`ibev_energy.monitor.monitor_synth` serialized with rclpy.
 
 Printed: us/message of each path (best of ``--repeat``), the ratio old/new, a component
 split (write / decode / feed, separate loops), the fast decoder's declines, peak RSS
@@ -42,9 +42,9 @@ import time
 from pathlib import Path
 from typing import List, Tuple
 
-from ibev_energy import bag as bagio
-from ibev_energy.cdr_fast import FastDecoder
-from ibev_energy.monitor_core import MonitorConfig, RunMonitor
+from ibev_energy.monitor import bag as bagio
+from ibev_energy.monitor.cdr_fast import FastDecoder
+from ibev_energy.monitor.monitor_core import MonitorConfig, RunMonitor
 from ibev_msgs_py import contract, convert
 
 Msg = Tuple[str, str, str, bytes, int]  # contract name, bag topic, msgtype, raw, log time
@@ -71,7 +71,7 @@ def load_bag(path: Path) -> Tuple[List[Msg], dict]:
 def synthetic(steps: int) -> Tuple[List[Msg], dict]:
     from rclpy.serialization import serialize_message
 
-    from ibev_energy.monitor_synth import SynthSpec, synthetic_run
+    from ibev_energy.monitor.monitor_synth import SynthSpec, synthetic_run
 
     spec = SynthSpec(n_steps=steps)
     t0 = 1_800_000_000_000_000_000

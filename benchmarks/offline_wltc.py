@@ -66,8 +66,8 @@ def main(argv=None) -> int:
         ap.error(f"--repeats: {args.repeats}, accepted >= 5 (the medians need at least 5)")
 
     t_imp0 = time.perf_counter()
-    from ibev_energy import fastloop
-    from ibev_energy.runner import Scenario, build, run_scenario
+    from ibev_energy.offline import fastloop
+    from ibev_energy.offline.runner import Scenario, build, run_scenario
     from ibev_profiles.cycles import load_cycle
     import ibev_plant.linearize  # noqa: F401  (import cost belongs to "imports", not the run)
     import ibev_controller.lqi  # noqa: F401

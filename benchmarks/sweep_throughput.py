@@ -12,7 +12,7 @@ three ways, and each is timed from the first run submitted to the last result wr
 
 * ``serial``: ``run_scenario(sc, engine="fast")`` in a loop in this process, after one
   untimed warm-up (the compiled loop loaded);
-* ``local``: ``ibev_energy.sweep.run_sweep`` on a fresh LocalCluster of ``--jobs``
+* ``local``: ``ibev_energy.offline.sweep.run_sweep`` on a fresh LocalCluster of ``--jobs``
   single-thread worker processes (the cluster's start and the workers' first compiled-loop
   load are inside the time: a sweep pays them every time);
 * ``scheduler``: ``run_sweep`` against ``dask scheduler`` and ``--jobs`` ``dask worker``
@@ -40,7 +40,7 @@ SWEEP_TIMEOUT_S = 3600.0
 
 
 def scenarios(n):
-    from ibev_energy.runner import Scenario
+    from ibev_energy.offline.runner import Scenario
     return [Scenario(model=SPEED_MODELS[i % len(SPEED_MODELS)], cycle="nedc",
                      estimator="kalman", controller="lqi", noise=True,
                      seed=i // len(SPEED_MODELS))
@@ -92,8 +92,8 @@ def energies(rows):
 
 
 def run_serial(scs):
-    from ibev_energy import fastloop
-    from ibev_energy.runner import run_scenario
+    from ibev_energy.offline import fastloop
+    from ibev_energy.offline.runner import run_scenario
     from ibev_msgs_py.jsonio import json_safe
     fastloop.warm_up()
     t0 = time.perf_counter()
@@ -102,7 +102,7 @@ def run_serial(scs):
 
 
 def run_local(scs, jobs, out):
-    from ibev_energy.sweep import run_sweep
+    from ibev_energy.offline.sweep import run_sweep
     watch = WorkerWatch()
     watch.start()
     t0 = time.perf_counter()
@@ -115,7 +115,7 @@ def run_local(scs, jobs, out):
 
 def run_scheduler(scs, jobs, out, base):
     from distributed import Client
-    from ibev_energy.sweep import run_sweep
+    from ibev_energy.offline.sweep import run_sweep
     from ibev_msgs_py import procs
     dask = Path(sys.executable).parent / "dask"
     sched_file = base / "scheduler.json"

@@ -20,12 +20,12 @@ setup(
     tests_require=["pytest"],
     entry_points={
         "console_scripts": [
-            "energy_monitor = ibev_energy.monitor_node:main",
-            "composed = ibev_energy.composed:main",
-            "ibev-sim = ibev_energy.sim_cli:main",
-            "ibev-analyse = ibev_energy.analyse:main",
-            "ibev-check-driver = ibev_energy.driver_check_cli:main",
-            "ibev-reproduce = ibev_energy.reproduce:main",
+            "energy_monitor = ibev_energy.monitor.monitor_node:main",
+            "composed = ibev_energy.monitor.composed:main",
+            "ibev-sim = ibev_energy.offline.sim_cli:main",
+            "ibev-analyse = ibev_energy.monitor.analyse:main",
+            "ibev-check-driver = ibev_energy.monitor.driver_check_cli:main",
+            "ibev-reproduce = ibev_energy.paper.reproduce:main",
         ],
     },
 )

@@ -429,7 +429,7 @@ else
   for n in "${node_list[@]}"; do start "$n" "$BIN/$n" "${ROS_ARGS[@]}"; done
 fi
 if [ "$PLANT_SRC" = external ]; then
-  start driver_wait "$BIN/python" -m ibev_energy.driver_wait --timeout-s "$DRIVER_TIMEOUT_S" "${ROS_ARGS[@]}"
+  start driver_wait "$BIN/python" -m ibev_energy.monitor.driver_wait --timeout-s "$DRIVER_TIMEOUT_S" "${ROS_ARGS[@]}"
 fi
 
 # (the timers' output goes to /dev/null: a lingering sleep must not hold the caller's pipes)
@@ -481,7 +481,7 @@ PLOTS_DONE=0
 if [ -d "$OUT/bag" ] && [ ! -f "$OUT/bag/metadata.yaml" ]; then
   # the recorder was killed: copy what it flushed into a closed bag every rosbag2 tool opens
   say "the bag was not closed (recorder killed): recovering it (original kept as bag.partial/)"
-  "$BIN/python" -c 'import sys; from ibev_energy.bag import recover_main; sys.exit(recover_main(sys.argv[1:]))' \
+  "$BIN/python" -c 'import sys; from ibev_energy.monitor.bag import recover_main; sys.exit(recover_main(sys.argv[1:]))' \
     "$OUT/bag" 2>&1 | tee -a "$LOG" >&2 || say "warning: bag recovery failed; the unclosed bag stays as it is"
 fi
 if [ ! -f "$REPORT" ] && [ -d "$OUT/bag" ]; then
@@ -500,7 +500,7 @@ if [ "$INCOMPLETE" = 1 ]; then
   [ -n "$STOP_SIGNAL" ] && mark_args+=(--interrupted "SIG$STOP_SIGNAL")
   [ "$TIMED_OUT" = 1 ] && mark_args+=(--timed-out "$TIMEOUT_S")
   # shellcheck disable=SC2016
-  if ! "$BIN/python" -c 'import sys; from ibev_energy.analyse import mark_main; sys.exit(mark_main(sys.argv[1:]))' \
+  if ! "$BIN/python" -c 'import sys; from ibev_energy.monitor.analyse import mark_main; sys.exit(mark_main(sys.argv[1:]))' \
       "${mark_args[@]}" 2>&1 | tee -a "$LOG" >&2; then
     say "error: could not mark $REPORT incomplete"
   fi
@@ -523,7 +523,7 @@ if [ "$PLOTS" = 1 ] && [ "$PLOTS_DONE" = 0 ] && [ -d "$OUT/bag" ]; then
   fi
 fi
 if [ -f "$REPORT" ]; then  # the summary a person reads (incomplete runs too)
-  "$BIN/python" -m ibev_energy.summary "$REPORT" 2>>"$LOG" | while IFS= read -r l; do say "$l"; done || true
+  "$BIN/python" -m ibev_energy.monitor.summary "$REPORT" 2>>"$LOG" | while IFS= read -r l; do say "$l"; done || true
 fi
 if [ -n "$STOP_SIGNAL" ]; then
   say "stopped by SIG$STOP_SIGNAL: $OUT (report.json: complete false, interrupted)"

@@ -1,1 +1,2 @@
-"""Energy indices, the offline closed-loop runner, bag recording and analysis, paper reproduction."""
+"""Energy indices and run metrics (``metrics``), the offline closed-loop runner (``offline``), the
+ROS monitor, bags and analysis (``monitor``), the paper reproduction (``paper``)."""

@@ -3,15 +3,15 @@
 The vehicle family's parameter files give some ``assumed`` values a plausible range
 (``range: [lo, hi]`` with a ``range_reason``, :mod:`ibev_plant.params`). The ensemble draws
 ``N`` points in the unit cube of those parameters (seeded, Latin hypercube or uniform:
-:func:`ibev_energy.sweep_spec.unit_sample`); coordinate ``u`` of a parameter becomes
+:func:`ibev_energy.offline.sweep_spec.unit_sample`); coordinate ``u`` of a parameter becomes
 ``lo + u (hi - lo)`` in the member files that range it, so the lithium-ion and lead-acid
 cars of one point are the same car with its own battery: the vehicle, motor, gear and shaft
 parameters are shared, and each battery parameter is a dimension per battery kind (the
 lead-acid pack's charge acceptance does not follow the lithium-ion pack's). Each point runs
-the Table 2 runs the claims section uses (:func:`ibev_energy.repro_runs.plan`) as one sweep
-(:func:`ibev_energy.sweep.run_sweep`: Dask, resumable, rows in grid order, parameters
-overridden by name through :mod:`ibev_energy.overrides`), and
-:func:`ibev_energy.reproduce.section_claims` gives each point's verdicts with the report's own
+the Table 2 runs the claims section uses (:func:`ibev_energy.paper.runs.plan`) as one sweep
+(:func:`ibev_energy.offline.sweep.run_sweep`: Dask, resumable, rows in grid order, parameters
+overridden by name through :mod:`ibev_energy.offline.overrides`), and
+:func:`ibev_energy.paper.reproduce.section_claims` gives each point's verdicts with the report's own
 significance rule.
 
 Per claim: the fraction of points where it holds (and holds at least in direction), with a
@@ -32,10 +32,10 @@ import numpy as np
 
 from ibev_msgs_py import catalogue
 
-from ibev_energy import overrides as ov
-from ibev_energy import repro_verdict as rv
+from ibev_energy.offline import overrides as ov
+from ibev_energy.paper import verdict as rv
 
-#: Sampling methods (:func:`ibev_energy.sweep_spec.unit_sample`).
+#: Sampling methods (:func:`ibev_energy.offline.sweep_spec.unit_sample`).
 METHODS = ("lhs", "random")
 #: Where the significance floor of each point comes from: the nominal vehicle's
 #: halved-sub-step runs (``nominal``) or the point's own (``each``, twice the runs).
@@ -103,7 +103,7 @@ class EnsembleConfig:
         Seed of the sample (printed in the report).
     method : {"lhs", "random"}
     profiles : tuple of str
-        Report profiles each vehicle runs (``repro_runs.PROFILES``).
+        Report profiles each vehicle runs (``runs.PROFILES``).
     vehicle : str
         The vehicle family sampled around (its member files carry the ranges).
     params : tuple of str or None
@@ -129,7 +129,7 @@ class EnsembleConfig:
     jobs: int = 2
 
     def __post_init__(self):
-        from ibev_energy.repro_runs import PROFILES
+        from ibev_energy.paper.runs import PROFILES
         if isinstance(self.n, bool) or not isinstance(self.n, int) or self.n < 1:
             raise ValueError(f"--ensemble: {self.n!r}, accepted an integer >= 1 (the number "
                              f"of sampled vehicles)")
@@ -290,7 +290,7 @@ def dimensions(sets: Mapping[str, Tuple[str, Any]], names: Optional[Sequence[str
 def sample(dims: Sequence[Dimension], n: int, seed: int, method: str = "lhs") -> np.ndarray:
     """``(n, len(dims))`` unit coordinates: the same for a seed on any machine and any
     number of workers (drawn here, before anything is distributed)."""
-    from ibev_energy.sweep_spec import unit_sample
+    from ibev_energy.offline.sweep_spec import unit_sample
     return unit_sample(method, int(n), len(dims), int(seed))
 
 
@@ -321,8 +321,8 @@ def plan_runs(config: EnsembleConfig, dims: Sequence[Dimension], u: np.ndarray,
     """The runs: per point the report's Table 2 runs (and their floor runs when
     ``config.floor == "each"``); with ``with_nominal`` the nominal vehicle's Table 2 and
     floor runs first (the floors of ``floor="nominal"`` and the nominal effect)."""
-    from ibev_energy.repro_runs import plan, resolve_cycle
-    from ibev_energy.runner import Scenario
+    from ibev_energy.paper.runs import plan, resolve_cycle
+    from ibev_energy.offline.runner import Scenario
 
     jobs = [j for j in plan(config.profiles, [config.vehicle])
             if j.group in ("table2", "floor")]
@@ -359,7 +359,7 @@ def plan_runs(config: EnsembleConfig, dims: Sequence[Dimension], u: np.ndarray,
 
 
 def _job_result(key: str, row: Mapping[str, Any]):
-    from ibev_energy.repro_runs import JobResult
+    from ibev_energy.paper.runs import JobResult
     err = row.get("error") or ""
     return JobResult(key, key.split("/", 1)[0], {}, not err, dict(row) if not err else {},
                      error=err)
@@ -369,7 +369,7 @@ def execute(runs: Sequence[PlannedRun], out_dir: str, config: EnsembleConfig,
             quiet: bool = False, progress: Optional[bool] = None) -> List[Dict[str, Any]]:
     """Run ``runs`` as one sweep in ``out_dir`` (resumed when it holds a journal); the
     rows in the order of ``runs``."""
-    from ibev_energy.sweep import run_sweep
+    from ibev_energy.offline.sweep import run_sweep
 
     names: List[str] = []
     for r in runs:
@@ -389,7 +389,7 @@ def claim_outcomes(claims: Mapping[str, Any]) -> Dict[str, Dict[str, Any]]:
     Claim ids: ``<comparison>/<index>`` for the four comparisons and five indices, and the
     two further printed percentages by name.
     """
-    from ibev_energy.reproduce import CLAIM_SETS
+    from ibev_energy.paper.reproduce import CLAIM_SETS
 
     out: Dict[str, Dict[str, Any]] = {}
     for cname in CLAIM_SETS:
@@ -418,7 +418,7 @@ def point_claims(results: Mapping[str, Any], profiles: Sequence[str],
                  floors: Optional[dict] = None) -> Dict[str, Dict[str, Any]]:
     """The claim outcomes of one vehicle from its runs (``t2/...``, and ``floor/...`` when
     ``floors`` is None), by the report's own rules (:func:`reproduce.section_claims`)."""
-    from ibev_energy.reproduce import numerical_floors, section_claims
+    from ibev_energy.paper.reproduce import numerical_floors, section_claims
 
     floors = floors if floors is not None else numerical_floors(dict(results), profiles)
     return claim_outcomes(section_claims(dict(results), profiles, floors)["data"])
@@ -458,7 +458,7 @@ def spearman(x: Sequence[float], y: Sequence[float]) -> Tuple[float, float]:
 def claim_kinds(claim: str) -> Tuple[str, ...]:
     """Battery kinds of the plants a claim's runs use: only a parameter ranged on one of
     them can drive it (a lead-acid resistance does not reach a lithium-ion comparison)."""
-    from ibev_energy.reproduce import CLAIM_SETS
+    from ibev_energy.paper.reproduce import CLAIM_SETS
 
     cname = claim.split("/", 1)[0]
     if cname in CLAIM_SETS:
@@ -614,7 +614,7 @@ def fig_drivers(stats: Mapping[str, Mapping[str, Any]], u: np.ndarray,
 
 # ------------------------------------------------------------------------------ section
 def _fmt(x: Any, sig: int = 3) -> str:
-    from ibev_energy.reproduce import fmt
+    from ibev_energy.paper.reproduce import fmt
     return fmt(x, sig)
 
 
@@ -626,7 +626,7 @@ def section_ensemble(config: EnsembleConfig, dims: Sequence[Dimension], u: np.nd
 
     Plain data in, so it can be tested on constructed outcomes without running anything.
     """
-    from ibev_energy.reproduce import md_table
+    from ibev_energy.paper.reproduce import md_table
 
     extra = dict(extra or {})
     stats = summarise(outcomes, u, dims)
@@ -750,10 +750,10 @@ def run_ensemble(config: EnsembleConfig, out_dir: str, fig_dir: str, rel: str = 
     ----------
     nominal_results : mapping, optional
         The report's own runs of the family's nominal vehicle, keyed ``t2/...`` and
-        ``floor/...`` (:class:`repro_runs.JobResult`): reused instead of run again.
+        ``floor/...`` (:class:`runs.JobResult`): reused instead of run again.
     """
-    from ibev_energy.reproduce import numerical_floors
-    from ibev_energy.sweep import code_identity
+    from ibev_energy.paper.reproduce import numerical_floors
+    from ibev_energy.offline.sweep import code_identity
 
     t0 = time.perf_counter()
     dims, u = prepare(config)
@@ -776,7 +776,7 @@ def run_ensemble(config: EnsembleConfig, out_dir: str, fig_dir: str, rel: str = 
     outcomes = [point_claims(res, config.profiles,
                              floors_nom if config.floor == "nominal" else None)
                 for res in per_point]
-    from ibev_energy.overrides import file_sha256
+    from ibev_energy.offline.overrides import file_sha256
     sets = family_sets(config.vehicle)
     extra = {"failed_runs": failed, "n_runs": len(runs), "wall_s": time.perf_counter() - t0,
              "provenance": {"code": code_identity(),

@@ -1,7 +1,7 @@
 """One-pass decoding of the energy monitor's contract messages from CDR bytes (pure).
 
 The monitor receives every loop message serialized (raw subscriptions). The reference
-path decodes the bytes with the rosbags typestore (:func:`ibev_energy.bag.deserialize`)
+path decodes the bytes with the rosbags typestore (:func:`ibev_energy.monitor.bag.deserialize`)
 and then checks the message with :func:`ibev_msgs_py.validate.decode` (``strict=False``,
 the monitor's rules): about 14 us per message (``benchmarks/monitor_path.py``: 8.7 us
 rosbags + 5.0 us feed), ten messages per step, most of the monitor's Python time; this
@@ -14,7 +14,7 @@ and gets the reference result, so no rejection and no reason changes:
   the type read (so data that rosbags cannot read is declined, not half-read), strings
   length-prefixed and NUL-terminated UTF-8, and only the padding rclpy's serializer leaves
   after the last field: Fast-CDR sizes its buffer as if every empty float64 sequence were
-  8-aligned (see :func:`ibev_energy.bag.deserialize`; measured tails of a ``JointState``:
+  8-aligned (see :func:`ibev_energy.monitor.bag.deserialize`; measured tails of a ``JointState``:
   4, 8 or 12 bytes with one to three empty sequences, never more), so up to
   :data:`TAIL_PER_EMPTY_F64` bytes per empty float64 sequence more than
   :data:`MAX_TRAILING` (rosbags' own tolerance; measured for the other types: 0); longer

@@ -1,8 +1,9 @@
-"""Offline closed-loop runs: :func:`run_scenario` builds a scenario (:mod:`ibev_energy.scenario`)
-and runs it on one of two engines that give the same report: ``engine="reference"``
-(:mod:`ibev_energy.reference_engine`, the plain Python loop, the definition) and
-``engine="fast"`` (:mod:`ibev_energy.fastloop`, the same kernels fused into one compiled loop;
-used by ``ibev-sim``). The names of :mod:`ibev_energy.scenario` are re-exported here.
+"""Offline closed-loop runs: :func:`run_scenario` builds a scenario
+(:mod:`ibev_energy.offline.scenario`) and runs it on one of two engines that give the same
+report: ``engine="reference"`` (:mod:`ibev_energy.offline.reference_engine`, the plain Python
+loop, the definition) and ``engine="fast"`` (:mod:`ibev_energy.offline.fastloop`, the same
+kernels fused into one compiled loop; used by ``ibev-sim``). The names of
+:mod:`ibev_energy.offline.scenario` are re-exported here.
 """
 
 from __future__ import annotations
@@ -10,13 +11,12 @@ from __future__ import annotations
 import time
 from typing import Callable, Optional
 
-from ibev_energy.reference_engine import applied_duty, reference_loop  # noqa: F401
-from ibev_energy.scenario import (CONTROLLERS, DESIGN_SPEED_KMH, DESIGNS, ENGINES,  # noqa: F401
-                                  ESTIMATORS, MODELS, REPORT_KEYS, STANDSTILL_MPS, RunResult,
-                                  RunStats, Scenario, Setup, build, import_cores,
-                                  make_controller, make_report, resolved_parameters,
-                                  scenario_dict, scenario_fields, trace_columns,
-                                  vehicle_params)
+from ibev_energy.offline.reference_engine import applied_duty, reference_loop  # noqa: F401
+from ibev_energy.offline.scenario import (  # noqa: F401
+    CONTROLLERS, DESIGN_SPEED_KMH, DESIGNS, ENGINES, ESTIMATORS, MODELS, REPORT_KEYS,
+    STANDSTILL_MPS, RunResult, RunStats, Scenario, Setup, build, import_cores, make_controller,
+    make_report, resolved_parameters, scenario_dict, scenario_fields, trace_columns,
+    vehicle_params)
 from ibev_msgs_py import catalogue
 
 
@@ -31,14 +31,14 @@ def run_scenario(scenario: Scenario, trace_path=None,
     trace_path : path-like, optional
         Write the per-step trace (:func:`trace_columns`) there, streamed.
     progress : callable(done_steps, total_steps), optional
-        Called every few thousand steps (e.g. :class:`ibev_energy.trace.Progress`).
+        Called every few thousand steps (e.g. :class:`ibev_energy.offline.trace.Progress`).
     engine : {"reference", "fast"}
         ``reference``: the Python loop over the core objects (the definition);
-        ``fast``: ``ibev_energy.fastloop`` (same matrices and kernel, compiled).
+        ``fast``: ``ibev_energy.offline.fastloop`` (same matrices and kernel, compiled).
     """
     catalogue.accepted("engine", engine, ENGINES)
     if engine == "fast":
-        from ibev_energy.fastloop import run_fast
+        from ibev_energy.offline.fastloop import run_fast
         return run_fast(scenario, trace_path=trace_path, progress=progress)
     import_cores()
     t0 = time.perf_counter()

@@ -1,4 +1,4 @@
-"""``python -m ibev_energy.driver_wait``: wait until a vehicle driver is on the ROS graph.
+"""``python -m ibev_energy.monitor.driver_wait``: wait until a vehicle driver is on the ROS graph.
 
 ``scripts/run_cycle.sh --plant external`` starts every node but the plant and runs this
 beside them: it exits 0 once every topic a driver publishes (:data:`DRIVER_TOPICS`) has a
@@ -40,7 +40,7 @@ def wait_for(count_publishers, timeout_s: float, period_s: float = 0.1,
 def main(argv: Optional[Sequence[str]] = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     own = argv[:argv.index("--ros-args")] if "--ros-args" in argv else argv
-    ap = argparse.ArgumentParser(prog="python -m ibev_energy.driver_wait",
+    ap = argparse.ArgumentParser(prog="python -m ibev_energy.monitor.driver_wait",
                                  description=__doc__.splitlines()[0])
     ap.add_argument("--timeout-s", type=float, default=60.0,
                     help="give up after this many seconds (default 60)")

@@ -4,7 +4,7 @@ Two uses (the ``composed`` console script):
 
 ``composed plan --model M --cycle C --estimator E --controller L --rate-hz R [--noise] [--seed N]
 --linear-model FILE [--defaults FILE] [--params FILE] --out DIR``
-    Resolve a scenario exactly as the offline runner does (``ibev_energy.runner``: design
+    Resolve a scenario exactly as the offline runner does (``ibev_energy.offline.runner``: design
     model -> plant, battery chemistry, 60 km/h linearization) and write ``DIR/params.yaml``:
     one ROS parameter block per node: ``--defaults`` (``config/run_defaults.yaml``), then
     the user's overrides ``--params``, then the run's own values, including the
@@ -121,7 +121,7 @@ def _load_yaml(path: Path, what: str = "YAML file") -> Dict:
 def node_params_classes() -> Dict[str, type]:
     """The parameter dataclass of every node (their ``__post_init__`` validates)."""
     from ibev_controller.node import ControllerNodeParams
-    from ibev_energy.monitor_node import MonitorNodeParams
+    from ibev_energy.monitor.monitor_node import MonitorNodeParams
     from ibev_estimator.node import EstimatorNodeParams
     from ibev_plant.node import PlantNodeParams
     from ibev_profiles.node import ProfileParams
@@ -253,7 +253,7 @@ def plan(model: str, cycle: str, estimator: str, rate_hz: float, noise: bool, se
     ``ack_window_steps`` = :data:`ACK_WINDOW_STEPS` (the monitor's ``ack_period_steps``
     must not exceed it); without the monitor, or in ``realtime``, it is 0 (off).
     """
-    from ibev_energy.runner import Scenario
+    from ibev_energy.offline.runner import Scenario
     from ibev_plant.models import default_params_for
     from ibev_msgs_py.linear_model import LinearModel
     from ibev_profiles.cycles import load_cycle
@@ -441,7 +441,7 @@ def factories(names: Sequence[str]):
         elif name == "controller":
             from ibev_controller.node import ControllerNode as cls
         elif name == "energy_monitor":
-            from ibev_energy.monitor_node import EnergyMonitor as cls
+            from ibev_energy.monitor.monitor_node import EnergyMonitor as cls
         else:
             raise ValueError(f"--nodes: {name!r} is not accepted; accepted: "
                              f"{', '.join(NODE_ORDER)}")

@@ -1,6 +1,6 @@
 """The closed-loop runs behind Tables 2-3, the claims and the figures of the report.
 
-Every run is one ``ibev_energy.runner.Scenario`` executed by ``run_scenario`` in a pool of
+Every run is one ``ibev_energy.offline.runner.Scenario`` executed by ``run_scenario`` in a pool of
 worker processes (two by default: the machine's cores). A worker returns plain data only
 (the report dict, a few derived figures, and a decimated trace for the figures), so the
 parent never needs the plant objects. A run that fails is returned with its error; the
@@ -149,7 +149,7 @@ def plan(profiles: Sequence[str], vehicles: Sequence[str] = VEHICLES,
 
 def _engine() -> str:
     try:
-        from ibev_energy import fastloop  # noqa: F401
+        from ibev_energy.offline import fastloop  # noqa: F401
         return "fast"
     except Exception:
         return "reference"
@@ -166,8 +166,8 @@ def run_job(job: Job, engine: Optional[str] = None) -> JobResult:
     """Execute one job (in a worker); never raises."""
     t0 = time.perf_counter()
     try:
-        from ibev_energy.runner import Scenario, run_scenario
-        from ibev_energy.trace import read_trace
+        from ibev_energy.offline.runner import Scenario, run_scenario
+        from ibev_energy.offline.trace import read_trace
 
         f = dict(job.fields)
         cycle = resolve_cycle(f.pop("profile"))
@@ -252,7 +252,7 @@ def run_all(jobs: Sequence[Job], n_workers: int = 2,
     eng = _engine()
     if eng == "fast":
         try:
-            from ibev_energy import fastloop
+            from ibev_energy.offline import fastloop
             if hasattr(fastloop, "warm_up"):
                 fastloop.warm_up()  # compile once before forking
         except Exception:

@@ -1,7 +1,7 @@
 """``ibev-check-driver``: the command of the driver contract checker.
 
-The checks are the pure core :mod:`ibev_energy.driver_check` (a bag is read there too); the
-live listener is the thin node :mod:`ibev_energy.driver_check_node`, imported only for
+The checks are the pure core :mod:`ibev_energy.monitor.driver_check` (a bag is read there too); the
+live listener is the thin node :mod:`ibev_energy.monitor.driver_check_node`, imported only for
 ``--listen``. This module only parses the command line and prints.
 """
 
@@ -12,8 +12,8 @@ import sys
 from pathlib import Path
 from typing import Any, Mapping, Optional, Sequence
 
-from ibev_energy.driver_check import (TIME_MODES, CheckConfig, check_bag, exit_status,
-                                      format_table)
+from ibev_energy.monitor.driver_check import (TIME_MODES, CheckConfig, check_bag, exit_status,
+                                              format_table)
 from ibev_msgs_py import contract, jsonio
 
 
@@ -66,7 +66,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
                           time_mode=args.time_mode or "realtime", source="listen")
         lst = None
         try:
-            from ibev_energy.driver_check_node import Listener
+            from ibev_energy.monitor.driver_check_node import Listener
 
             lst = Listener(cfg, namespace=args.namespace or "/")
             rep = lst.run(5.0 if args.listen is None else args.listen)

@@ -1,7 +1,7 @@
 """``ibev-analyse BAG [--json] [--plots DIR]``: the run report from a bag alone.
 
 The bag is replayed, message by message in its log-time (= receive) order, through the
-same :class:`ibev_energy.monitor_core.RunMonitor` the live ``energy_monitor`` uses, so the
+same :class:`ibev_energy.monitor.monitor_core.RunMonitor` the live ``energy_monitor`` uses, so the
 report equals the ``report.json`` the monitor wrote (``wall_s`` included: both are the
 receive-time span of the loop messages). Only the contract topics are needed, so a bag
 recorded from a real vehicle works too; the scenario metadata (rate, origin, model ...)
@@ -28,10 +28,10 @@ import sys
 from pathlib import Path
 from typing import Any, Dict, Optional, Sequence, Tuple
 
-from ibev_energy import bag as bagio
+from ibev_energy.monitor import bag as bagio
 from ibev_msgs_py import provenance
-from ibev_energy.cdr_fast import FastDecoder
-from ibev_energy.monitor_core import MonitorConfig, RunMonitor
+from ibev_energy.monitor.cdr_fast import FastDecoder
+from ibev_energy.monitor.monitor_core import MonitorConfig, RunMonitor
 from ibev_msgs_py import contract, convert, jsonio
 
 #: Scenario metadata keys stored in the bag and copied into the report.
@@ -362,7 +362,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         print(f"ibev-analyse: {exc}", file=sys.stderr)
         return 1
     if args.plots:
-        from ibev_energy.plots import plot_fig7
+        from ibev_energy.monitor.plots import plot_fig7
 
         title = " / ".join(str(rep.get(k)) for k in ("model", "cycle") if rep.get(k))
         files = plot_fig7(mon.trace.arrays(), args.plots, title=title or None)

@@ -1,11 +1,11 @@
 """Does a vehicle driver keep the topic contract? The pure core of ``ibev-check-driver``
-(the command: :mod:`ibev_energy.driver_check_cli`).
+(the command: :mod:`ibev_energy.monitor.driver_check_cli`).
 
 A hardware-in-the-loop user replaces the simulated plant by a driver node of a real vehicle
 (``docs/ros_runtime.md``, "Replacing the simulated plant with a real vehicle driver"). This
 module checks, topic by topic, what such a driver publishes against the contract
 (:mod:`ibev_msgs_py.contract`) before a run, from a live listen (``--listen S``, the rclpy
-side is :mod:`ibev_energy.driver_check_node`) or from a bag (``--bag DIR``):
+side is :mod:`ibev_energy.monitor.driver_check_node`) or from a bag (``--bag DIR``):
 
 ``present``      the topic has messages (a missing driver topic, or a publisher that sends
                  nothing, fails);
@@ -42,7 +42,7 @@ side is :mod:`ibev_energy.driver_check_node`) or from a bag (``--bag DIR``):
 :class:`DriverCheck` is the core: feed it ``(topic, type, receive time, message or raw
 bytes)`` and the endpoints' QoS, then :meth:`DriverCheck.report`. It decodes every message
 once, with :func:`ibev_msgs_py.validate.decode` (raw bytes through
-:func:`ibev_energy.bag.deserialize` first), and applies the stamp rules of
+:func:`ibev_energy.monitor.bag.deserialize` first), and applies the stamp rules of
 :class:`~ibev_msgs_py.validate.InputGuard`; it keeps running statistics, so memory does
 not grow with a long bag. No rclpy here.
 
@@ -334,7 +334,7 @@ class DriverCheck:
         if topic in SIM_ONLY_TOPICS and self.cfg.time_mode == "realtime":
             return  # counted; a driver must not publish it (sim_only)
         if isinstance(msg, (bytes, bytearray, memoryview)):
-            from ibev_energy.bag import deserialize  # rosbags, only for bytes
+            from ibev_energy.monitor.bag import deserialize  # rosbags, only for bytes
             try:
                 msg = deserialize(msg, msgtype)
             except Exception as exc:  # noqa: BLE001 - any decoder error is the finding
@@ -359,7 +359,7 @@ class DriverCheck:
         if msgtype != contract.topic(START_TOPIC).msg_type:
             return
         if isinstance(msg, (bytes, bytearray, memoryview)):
-            from ibev_energy.bag import deserialize
+            from ibev_energy.monitor.bag import deserialize
             try:
                 msg = deserialize(msg, msgtype)
             except Exception:  # noqa: BLE001 - counted under its type; no stamp
@@ -855,7 +855,7 @@ def bag_endpoints(path) -> Dict[str, List[Endpoint]]:
     """
     import yaml
 
-    from ibev_energy import bag as bagio
+    from ibev_energy.monitor import bag as bagio
 
     path = Path(path)
     if not bagio.is_closed(path):
@@ -903,10 +903,10 @@ def check_bag(path, rate_hz: Optional[float] = None, time_mode: Optional[str] = 
     """Run the checks on a recorded bag (closed, or left unclosed by a killed recorder).
 
     The rate and time mode come from the arguments, else the bag's run metadata, else the
-    rate is inferred from the stamps (:func:`ibev_energy.analyse.infer_rate_hz`) and the
+    rate is inferred from the stamps (:func:`ibev_energy.monitor.analyse.infer_rate_hz`) and the
     time mode is ``realtime`` (a foreign bag: a vehicle).
     """
-    from ibev_energy import bag as bagio
+    from ibev_energy.monitor import bag as bagio
 
     path = Path(path)
     meta = bagio.read_run_meta(path)
@@ -914,7 +914,7 @@ def check_bag(path, rate_hz: Optional[float] = None, time_mode: Optional[str] = 
     if rate_hz is None:
         rate_hz = meta.get("rate_hz")
     if rate_hz is None:
-        from ibev_energy.analyse import infer_rate_hz
+        from ibev_energy.monitor.analyse import infer_rate_hz
 
         inferred = infer_rate_hz(path)
         if inferred is None:

@@ -1,4 +1,5 @@
-"""A few lines a person reads at the end of a run (``python -m ibev_energy.summary REPORT``).
+"""A few lines a person reads at the end of a run
+(``python -m ibev_energy.monitor.summary REPORT``).
 
 ``scripts/run_cycle.sh`` prints them after every run; the numbers come from ``report.json``
 alone, with the precision a reader needs (energies to 4 significant digits, times to 0.1 s).
@@ -81,11 +82,11 @@ def summary_lines(rep: Mapping[str, Any], run_dir: Optional[Path] = None) -> Lis
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
-    """``python -m ibev_energy.summary RUN_DIR/report.json``: print the summary (exit 2 if the
-    file cannot be read)."""
+    """``python -m ibev_energy.monitor.summary RUN_DIR/report.json``: print the summary (exit 2
+    if the file cannot be read)."""
     args = list(sys.argv[1:] if argv is None else argv)
     if len(args) != 1:
-        print("usage: python -m ibev_energy.summary REPORT.json", file=sys.stderr)
+        print("usage: python -m ibev_energy.monitor.summary REPORT.json", file=sys.stderr)
         return 2
     path = Path(args[0])
     try:

@@ -19,9 +19,9 @@ runs the plant on that vehicle parameter file, and the design on it too unless
 set fitted to the paper's printed matrices) runs its member of the plant's chemistry, a member
 (``paper_fit_leadacid``) runs as named.
 
-A sweep runs on Dask (``ibev_energy.sweep``): a LocalCluster of ``--jobs`` processes, or the
+A sweep runs on Dask (``ibev_energy.offline.sweep``): a LocalCluster of ``--jobs`` processes, or the
 cluster of ``--scheduler``; ``--spec`` reads its runs from a sweep spec file
-(``ibev_energy.sweep_spec``). Started again with the same ``--out`` it runs only what is not
+(``ibev_energy.offline.sweep_spec``). Started again with the same ``--out`` it runs only what is not
 in that directory's journal yet.
 """
 
@@ -35,8 +35,8 @@ from typing import List, Optional, Sequence
 from ibev_msgs_py import catalogue
 from ibev_plant.params import vehicle_path
 
-from ibev_energy.runner import (CONTROLLERS, DESIGNS, ENGINES, ESTIMATORS, MODELS, Scenario,
-                                run_scenario, vehicle_params)
+from ibev_energy.offline.runner import (CONTROLLERS, DESIGNS, ENGINES, ESTIMATORS, MODELS, Scenario,
+                                        run_scenario, vehicle_params)
 
 
 def _list(text: str, accepted: Optional[Sequence[str]], what: str) -> List[str]:
@@ -162,7 +162,7 @@ def _human(report: dict) -> str:
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
-    from ibev_energy.trace import Progress
+    from ibev_energy.offline.trace import Progress
 
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -228,8 +228,8 @@ def dumps_report(report: dict) -> str:
 
 def _sweep(parser: argparse.ArgumentParser, args) -> int:
     """``--sweep``: build the runs (spec file or axis options), check them, run them."""
-    from ibev_energy import sweep
-    from ibev_energy.sweep_spec import SpecError, cli_sweep, load_spec
+    from ibev_energy.offline import sweep
+    from ibev_energy.offline.sweep_spec import SpecError, cli_sweep, load_spec
 
     if args.trace:
         parser.error("--trace: not accepted with --sweep (one trace per run is too much)")

@@ -8,14 +8,14 @@
 * ``DIR/figures/*.png`` - Fig. 7-, 8- and 9-like figures from our runs.
 
 ``--ensemble N`` adds section 8: the claims on N vehicles sampled within the plausible
-ranges of the assumed parameters (:mod:`ibev_energy.repro_ensemble`; its runs are a sweep
+ranges of the assumed parameters (:mod:`ibev_energy.paper.ensemble`; its runs are a sweep
 in ``DIR/ensemble_runs``, on ``--scheduler tcp://HOST:PORT`` when given), its figures in
 ``DIR/figures/ensemble``; ``--only ensemble`` writes that section alone.
 
 Nothing in it is written by hand: every paper value comes from ``ibev_msgs_py.paper`` and
 is labelled "paper"; every other number is computed in this run and labelled "ours".
 Where we cannot reproduce a printed number the report shows what we get and why
-(:mod:`ibev_energy.repro_verdict` holds the rules). A core that is missing or a run that
+(:mod:`ibev_energy.paper.verdict` holds the rules). A core that is missing or a run that
 fails makes its cells "not available: <reason>"; nothing is filled in.
 
 The builders take plain data (dicts of run results) so that they can be tested without
@@ -40,8 +40,8 @@ import numpy as np
 from ibev_msgs_py import catalogue
 from ibev_msgs_py.jsonio import json_safe
 
-from ibev_energy import repro_verdict as rv
-from ibev_energy.repro_runs import (PROFILES, SPEED_MODELS, TABLE3_CASES, VEHICLES, JobResult,
+from ibev_energy.paper import verdict as rv
+from ibev_energy.paper.runs import (PROFILES, SPEED_MODELS, TABLE3_CASES, VEHICLES, JobResult,
                                     plan, run_all)
 
 INDICES = ("J1", "J2", "J3", "J4")
@@ -105,7 +105,7 @@ def section_matrices(models: Sequence[str] = SPEED_MODELS,
                      vehicle: str = catalogue.DEFAULT_VEHICLE) -> dict:
     """Section 1: printed matrices, their fixed reading, and our linearization on
     vehicle family ``vehicle``, with the class of every printed entry."""
-    from ibev_energy import repro_linear as rl
+    from ibev_energy.paper import linear as rl
 
     title = "1. Linearized matrices"
     md = [
@@ -243,7 +243,7 @@ def section_gains(models: Sequence[str] = SPEED_MODELS,
                   vehicle: str = catalogue.DEFAULT_VEHICLE) -> dict:
     """Section 2: printed K_z against the recomputations (ours on ``vehicle``), and the
     Kalman gain."""
-    from ibev_energy import repro_linear as rl
+    from ibev_energy.paper import linear as rl
 
     title = "2. Gains"
     md = [
@@ -798,7 +798,7 @@ def section_table3(results: Dict[str, JobResult], floors: Optional[dict] = None)
 def section_figures(results: Dict[str, JobResult], fig_dir: str, rel: str = "figures") -> dict:
     """Section 6: Fig. 7-, 8- and 9-like figures from our flat-profile runs (written to
     ``fig_dir``, linked as ``rel/<file>`` from the report)."""
-    from ibev_energy import repro_figures as rf
+    from ibev_energy.paper import figures as rf
 
     title = "6. Figures (ours)"
     md: List[str] = []
@@ -870,7 +870,7 @@ def section_heldout(results: Dict[str, JobResult], vehicle: str,
     settling times, Fig. 7e's SOC order), with the paper's law (``lqi``) on ``vehicle``;
     statements that follow from an assumption of the vehicle are consistency checks."""
     from ibev_msgs_py import paper
-    from ibev_energy import repro_linear as rl
+    from ibev_energy.paper import linear as rl
 
     floors = floors if floors is not None else numerical_floors(results, ["flat"])
     title = "0. Held-out statements (Fig. 7, Fig. 9)"
@@ -987,8 +987,8 @@ def section_minimum(results: Dict[str, JobResult], profiles: Sequence[str],
                     vehicle: str = catalogue.DEFAULT_VEHICLE) -> dict:
     """Section 7: the energy of following each trace, a true lower bound on any run that
     covers the trace's distance, and each design's E4 against both."""
-    from ibev_energy import repro_minimum as rmin
-    from ibev_energy.repro_runs import resolve_cycle
+    from ibev_energy.paper import minimum as rmin
+    from ibev_energy.paper.runs import resolve_cycle
 
     title = "7. Energy of following the trace, and a lower bound"
     md = [
@@ -998,7 +998,7 @@ def section_minimum(results: Dict[str, JobResult], profiles: Sequence[str],
         "the torque needs, viscous friction, battery resistance), with perfect regeneration "
         "and with the model's limits. It is *not* a lower bound on a run: a run that lags "
         "the trace, or drives it at another speed, can use less. (b) *Lower bound*: "
-        "`repro_minimum.run_lower_bound`, what any run of the plant that covers at least the "
+        "`paper.minimum.run_lower_bound`, what any run of the plant that covers at least the "
         "distance D in the time T must use (drag >= K_d D^3/T^2, rolling >= m g C_rr "
         "(D - eps T), viscous and copper by Cauchy-Schwarz). It assumes: "
         + "; ".join(rmin.BOUND_ASSUMPTIONS) + ". Every run is checked against the bound "
@@ -1074,7 +1074,7 @@ def section_minimum(results: Dict[str, JobResult], profiles: Sequence[str],
                 f"would cost, not a lower bound on a run's E4 (its chemical figure is "
                 f"meaningless). The 'drivable trace' rows follow the trace as closely as the "
                 f"motor current limit allows (catch-up at the limit, "
-                f"`repro_minimum.drivable_trace`).")
+                f"`paper.minimum.drivable_trace`).")
         md.append("")
         drows = []
         for m in SPEED_MODELS:
@@ -1333,7 +1333,7 @@ def build_report(out_dir: str, profiles: Sequence[str] = PROFILES, jobs: int = 2
         Pre-computed run results keyed ``<vehicle>/<run>`` (tests); skips the runs.
     vehicles : sequence of str
         Vehicle families (``catalogue.VEHICLE_FAMILIES``); every section runs on each.
-    ensemble : repro_ensemble.EnsembleConfig, optional
+    ensemble : ibev_energy.paper.ensemble.EnsembleConfig, optional
         Also the claims across sampled vehicles (section 8, ``ensemble`` in the JSON).
     only : {"ensemble"}, optional
         Only that section (no other runs).
@@ -1358,7 +1358,7 @@ def build_report(out_dir: str, profiles: Sequence[str] = PROFILES, jobs: int = 2
     if only == "ensemble" and ensemble is None:
         raise ValueError("--only ensemble: needs --ensemble N")
     if ensemble is not None:
-        from ibev_energy import repro_ensemble
+        from ibev_energy.paper import ensemble as repro_ensemble
         repro_ensemble.prepare(ensemble)  # a bad range or name fails before any run
     t0 = time.perf_counter()
 
@@ -1382,7 +1382,7 @@ def build_report(out_dir: str, profiles: Sequence[str] = PROFILES, jobs: int = 2
                 "derived": r.derived, "wall_s": r.wall_s} for k, r in sorted(results.items())}
     ens = None
     if ensemble is not None:
-        from ibev_energy import repro_ensemble
+        from ibev_energy.paper import ensemble as repro_ensemble
         say(f"[ibev-reproduce] ensemble: {ensemble.n} vehicles around {ensemble.vehicle}, "
             f"seed {ensemble.seed}")
         nominal = (_vehicle_results(results, ensemble.vehicle)
@@ -1424,7 +1424,7 @@ def build_report(out_dir: str, profiles: Sequence[str] = PROFILES, jobs: int = 2
           "runs on each vehicle family: `molina_itb3` (the vehicle-plausible car, the default "
           "of the drive cycles) and `paper_fit` (fitted to the printed matrices, the paper's "
           "own tests; ibev_plant/MODELS.md). Machine-readable: reproduction.json. The rules: "
-          "`ibev_energy/repro_verdict.py`.", ""]
+          "`ibev_energy/paper/verdict.py`.", ""]
     counts: Dict[str, Dict[str, Dict[str, int]]] = {}
     if per_vehicle:
         md += ["## Summary", ""] + summary_lines(per_vehicle, counts) + [""]
@@ -1463,7 +1463,7 @@ def build_report(out_dir: str, profiles: Sequence[str] = PROFILES, jobs: int = 2
 
 
 def _ensemble_default_n() -> int:
-    from ibev_energy.repro_ensemble import DEFAULT_N
+    from ibev_energy.paper.ensemble import DEFAULT_N
     return DEFAULT_N
 
 
@@ -1507,9 +1507,9 @@ def parse_args(argv=None) -> argparse.Namespace:
 
 
 def ensemble_config(args: argparse.Namespace, profiles: Sequence[str]):
-    """The :class:`repro_ensemble.EnsembleConfig` of the options (None without
+    """The :class:`ibev_energy.paper.ensemble.EnsembleConfig` of the options (None without
     ``--ensemble``); ``ValueError`` naming the option, the value and what is accepted."""
-    from ibev_energy import repro_ensemble as E
+    from ibev_energy.paper import ensemble as E
 
     if args.ensemble is None:
         for opt in ("ensemble_seed", "ensemble_profiles", "ensemble_params", "scheduler"):

@@ -28,7 +28,7 @@ In ``out_dir``:
   interrupted sweep leaves a prefix, and a resumed one the complete set. Parquet parts are
   written to a hidden temporary file and renamed, so the dataset only ever holds whole files.
 
-Each row holds the report (:data:`ibev_energy.runner.REPORT_KEYS`), ``error`` (empty on
+Each row holds the report (:data:`ibev_energy.offline.runner.REPORT_KEYS`), ``error`` (empty on
 success), ``run_key``, ``vehicle``, ``design``, one column per varied vehicle parameter and
 ``grid_index``; the JSON lines also hold the full scenario and both resolved parameter sets.
 A run that raises is recorded with its error (in the journal too: the same run fails the same
@@ -55,9 +55,9 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any, Dict, Iterator, List, Optional, Sequence, TextIO, Tuple
 
-from ibev_energy.drive_quality import SWEEP_COLUMNS, sweep_columns
-from ibev_energy.runner import (ENGINES, REPORT_KEYS, Scenario, run_scenario, scenario_dict,
-                                scenario_fields, vehicle_params)
+from ibev_energy.metrics.drive_quality import SWEEP_COLUMNS, sweep_columns
+from ibev_energy.offline.runner import (ENGINES, REPORT_KEYS, Scenario, run_scenario, scenario_dict,
+                                        scenario_fields, vehicle_params)
 from ibev_msgs_py import catalogue, jsonio, provenance
 from ibev_msgs_py.jsonio import json_safe  # noqa: F401 (re-exported)
 
@@ -102,7 +102,7 @@ def grid(base: Scenario, models: Sequence[str], cycles: Sequence[str],
          estimators: Sequence[str], seeds: Sequence[int]) -> List[Scenario]:
     """The scenarios of a command-line sweep (models x cycles x estimators x seeds, seeds
     fastest), validated (a bad name fails before anything runs)."""
-    from ibev_energy.sweep_spec import cli_sweep
+    from ibev_energy.offline.sweep_spec import cli_sweep
     return list(cli_sweep(base, models, cycles, estimators, seeds).scenarios)
 
 
@@ -517,7 +517,7 @@ def run_sweep(scenarios: Sequence[Scenario], out_dir, jobs: Optional[int] = None
     Parameters
     ----------
     scenarios : sequence of Scenario
-        The grid, in output order (``ibev_energy.sweep_spec``).
+        The grid, in output order (``ibev_energy.offline.sweep_spec``).
     out_dir : path-like
         Created if missing; holds the journal and the outputs (module docstring).
     jobs : int, optional

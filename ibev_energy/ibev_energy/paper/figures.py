@@ -1,13 +1,13 @@
 """Figures of the reproduction report (matplotlib, Agg backend), drawn from our runs only.
 
 * :func:`fig7` - like the paper's Fig. 7 (a-f): the six design models on the flat profile,
-  drawn by the energy-monitor helper's ``ibev_energy.plots.plot_fig7``.
+  drawn by the energy-monitor helper's ``ibev_energy.monitor.plots.plot_fig7``.
 * :func:`fig8` - like Fig. 8: the estimated design-model states of the observer cases.
 * :func:`fig9` - like Fig. 9: (a) output, (b) control signal, (c) motor-speed estimation
   error of the observer cases.
 
 Each takes plain ``{label: {column: list}}`` traces (the decimated runner traces of
-:mod:`ibev_energy.repro_runs`) and a file path, and returns the path written.
+:mod:`ibev_energy.paper.runs`) and a file path, and returns the path written.
 """
 
 from __future__ import annotations
@@ -31,7 +31,7 @@ def _col(tr: dict, name: str) -> Optional[np.ndarray]:
 
 
 def fig7(traces: Dict[str, dict], path: str, title: str = "") -> str:
-    """Fig. 7 (a-f) through the energy-monitor helper's :func:`ibev_energy.plots.plot_fig7`.
+    """Fig. 7 (a-f) through the energy-monitor helper's :func:`ibev_energy.monitor.plots.plot_fig7`.
 
     Maps the runner trace onto its columns: motor speed from the (noise-free) output y =
     omega_m, motor current from the controller's state ``xhat_i_m_a`` (the true state
@@ -40,7 +40,7 @@ def fig7(traces: Dict[str, dict], path: str, title: str = "") -> str:
     """
     import os
 
-    from ibev_energy.plots import plot_fig7
+    from ibev_energy.monitor.plots import plot_fig7
 
     runs = {}
     for name, tr in traces.items():

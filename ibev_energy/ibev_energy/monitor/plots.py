@@ -30,9 +30,9 @@ COLUMNS = ("t_s",) + tuple(p[1] for p in PANELS)
 
 def band_kmh(t_s, ref_kmh):
     """``(lo, hi)``: the WLTP tolerance band around a reference sampled at ``t_s`` (km/h),
-    from the drive-quality kernel (``ibev_energy.drive_quality``); None when the samples
+    from the drive-quality kernel (``ibev_energy.metrics.drive_quality``); None when the samples
     are not evenly spaced or not all finite (then no band can be drawn)."""
-    from ibev_energy import drive_quality as dq
+    from ibev_energy.metrics import drive_quality as dq
 
     t = np.asarray(t_s, dtype=float)
     r = np.asarray(ref_kmh, dtype=float) / dq.KMH_PER_MPS

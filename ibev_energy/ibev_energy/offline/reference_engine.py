@@ -1,5 +1,6 @@
 """The reference engine: the offline closed loop as a plain Python loop over the objects of
-:func:`ibev_energy.scenario.build` (the definition the fused loop and the ROS runtime follow).
+:func:`ibev_energy.offline.scenario.build` (the definition the fused loop and the ROS runtime
+follow).
 
 Time and step order
 -------------------
@@ -33,14 +34,14 @@ import math
 
 import numpy as np
 
-from ibev_energy.scenario import (RunStats, Setup, drive_quality_of, estimation_error_of,
-                                  trace_columns)
+from ibev_energy.offline.scenario import (RunStats, Setup, drive_quality_of, estimation_error_of,
+                                          trace_columns)
 from ibev_msgs_py.drive import applied_duty
 
 
 def reference_loop(setup: Setup, trace_path, progress) -> RunStats:
     """Run ``setup`` step by step (module docstring); returns the statistics."""
-    from ibev_energy.trace import TraceWriter
+    from ibev_energy.offline.trace import TraceWriter
     from ibev_plant import kernels as K
     from ibev_plant.kernels import Limit, at_full_load, limiter_side
 

@@ -50,7 +50,7 @@ linear zero crossing. Quantities that need states not on the bus are NaN and
 ``unavailable`` names the reason. The sampled figures are always computed as well and
 reported under ``sampled`` for comparison.
 
-The other report fields follow the offline runner's definitions (``ibev_energy.runner``,
+The other report fields follow the offline runner's definitions (``ibev_energy.offline.runner``,
 ``RunStats``) with the same float operations in the same step order: speed error
 ``|v_ref(t_k) - v(t_k)|`` in km/h from ``reference/speed`` and ``plant/vehicle_speed``,
 distance the plant's ``distance_m`` from ``plant/energy`` (else ``sum_k v(t_k) dt``),
@@ -68,7 +68,7 @@ from collections import deque
 from dataclasses import dataclass, field
 from typing import Any, Deque, Dict, List, Mapping, Optional, Tuple
 
-from ibev_energy import indices
+from ibev_energy.metrics import indices
 from ibev_msgs_py import contract, provenance
 # the shared validation pieces (one table of limits, one vocabulary, one throttle); the
 # names are part of this module's interface too (``ibev-analyse``, the monitor node)
@@ -387,7 +387,7 @@ class RunMonitor:
     def feed_raw(self, topic: str, raw, msgtype: str, fast: Any = None,
                  log_time_ns: Optional[int] = None) -> Tuple[Optional[Rejected], Optional[int]]:
         """:meth:`feed` for serialized bytes (live and from a bag): through ``fast`` (an
-        :class:`ibev_energy.cdr_fast.FastDecoder`) where it gives a result, else decoded the
+        :class:`ibev_energy.monitor.cdr_fast.FastDecoder`) where it gives a result, else decoded the
         reference way (rosbags, then :func:`decode` in :meth:`feed`).
 
         Returns
@@ -401,7 +401,7 @@ class RunMonitor:
         if got is not None:  # the one-pass decoder's result is decode()'s (cdr_fast)
             rej = self.feed_decoded(topic, got[0], got[1], log_time_ns=log_time_ns)
             return rej, (got[0] if rej is None else None)
-        from ibev_energy.bag import deserialize  # rosbags only where something declines
+        from ibev_energy.monitor.bag import deserialize  # rosbags only where something declines
         msg = deserialize(raw, msgtype)
         rej = self.feed(topic, msg, log_time_ns=log_time_ns)
         return rej, (stamp_of(topic, msg) if rej is None else None)
@@ -410,7 +410,7 @@ class RunMonitor:
                      log_time_ns: Optional[int] = None) -> Optional[Rejected]:
         """:meth:`feed` for a loop message already decoded: ``(stamp_ns, values)`` must be
         what :func:`decode` returns for it (the monitor node's one-pass decoder,
-        :class:`ibev_energy.cdr_fast.FastDecoder`, gives exactly that or declines).
+        :class:`ibev_energy.monitor.cdr_fast.FastDecoder`, gives exactly that or declines).
 
         Raises
         ------
@@ -568,7 +568,7 @@ class RunMonitor:
         ``config.vehicle`` or the plant model's default set."""
         import numpy as np
 
-        from ibev_energy.drive_quality import DriveQuality
+        from ibev_energy.metrics.drive_quality import DriveQuality
         from ibev_plant import kernels as PK
 
         sc = self.config.scenario
@@ -576,7 +576,7 @@ class RunMonitor:
         self._params = None
         self._plant_states: Optional[Tuple[Tuple[str, ...], Tuple[str, ...]]] = None
         if self.config.vehicle:
-            from ibev_energy.overrides import load_vehicle
+            from ibev_energy.offline.overrides import load_vehicle
             self._params = load_vehicle(self.config.vehicle)
         elif plant:
             from ibev_plant.models import default_params_for
@@ -600,7 +600,7 @@ class RunMonitor:
         self.ee = None  # EstimationError, made at the first step with both vectors
 
     def _vehicle_quality(self):
-        from ibev_energy.drive_quality import vehicle_quality
+        from ibev_energy.metrics.drive_quality import vehicle_quality
         sc = self.config.scenario
         return vehicle_quality(self._params, sc.get("plant"),
                                sc.get("cycle") or self.end_cycle or "")
@@ -657,7 +657,7 @@ class RunMonitor:
         return 1 if limited else 0
 
     def _make_ee(self, st: Dict[str, float], est: Dict[str, float]) -> None:
-        from ibev_energy.estimation_error import EstimationError
+        from ibev_energy.metrics.estimation_error import EstimationError
         if self._plant_states is not None:
             names, units = self._plant_states
             have = [(n, u) for n, u in zip(names, units) if n in st]
@@ -667,8 +667,8 @@ class RunMonitor:
 
     def quality_blocks(self) -> Dict[str, Any]:
         """The report's ``drive_quality`` and ``estimation_error`` blocks (as the offline
-        runner's, ``ibev_energy.scenario.quality_blocks``)."""
-        from ibev_energy.drive_quality import report_block
+        runner's, ``ibev_energy.offline.scenario.quality_blocks``)."""
+        from ibev_energy.metrics.drive_quality import report_block
         vq = self._vehicle_quality()
         self.dq.wltc = vq.wltc
         ee = self.ee
@@ -885,5 +885,5 @@ def lossless_fields(rep: Dict[str, Any]) -> Dict[str, Any]:
 
 def report_keys() -> Tuple[str, ...]:
     """Keys of the ``ibev-sim --json`` report in its order (the report of both engines)."""
-    from ibev_energy.scenario import REPORT_KEYS  # lazy: it pulls in the cores
+    from ibev_energy.offline.scenario import REPORT_KEYS  # lazy: it pulls in the cores
     return tuple(REPORT_KEYS)

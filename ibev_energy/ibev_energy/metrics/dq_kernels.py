@@ -2,9 +2,9 @@
 
 The one copy of every drive-quality rule (definitions and sources: ``docs/drive_quality.md``),
 on flat float64 arrays so that ``ibev_msgs_py.jit.jit`` compiles it and the fused offline
-loop (``ibev_energy.fastloop``) can call it inside its compiled loop. The reference engine,
+loop (``ibev_energy.offline.fastloop``) can call it inside its compiled loop. The reference engine,
 the energy monitor (and through it ``ibev-analyse``) and the array functions of
-:mod:`ibev_energy.drive_quality` call the same functions.
+:mod:`ibev_energy.metrics.drive_quality` call the same functions.
 
 State
 -----

@@ -7,7 +7,7 @@ the plant's true state at t_k (offline: the plant's state vector; ROS: ``plant/s
 have (a flexible design on a rigid plant, battery states of an IBEV design on a simple
 plant) have no true value, only the rest value ``Plant.state_as`` fills in, and are left
 out (listed under ``without_truth``). The sums run in the compiled kernel
-:func:`ibev_energy.dq_kernels.estimation_error_add`, the one copy used by the fused loop,
+:func:`ibev_energy.metrics.dq_kernels.estimation_error_add`, the one copy used by the fused loop,
 the reference engine and the monitor.
 """
 
@@ -18,7 +18,7 @@ from typing import Any, Dict, Optional, Sequence
 
 import numpy as np
 
-from ibev_energy import dq_kernels as K
+from ibev_energy.metrics import dq_kernels as K
 
 
 class EstimationError:

@@ -140,11 +140,11 @@ def write_synthetic_bag(path, spec: SynthSpec, namespace: str = "/",
                         messages=None, run_meta: Dict[str, Any] = None, close: bool = True):
     """Record ``messages`` (default: :func:`synthetic_run`) into a new bag as the monitor
     would: serialized with rclpy's CDR serializer (the bytes a raw subscription receives),
-    resolved names, the monitor's metadata. Returns the :class:`~ibev_energy.bag.BagRecorder`
-    (closed unless ``close=False``)."""
+    resolved names, the monitor's metadata. Returns the
+    :class:`~ibev_energy.monitor.bag.BagRecorder` (closed unless ``close=False``)."""
     from rclpy.serialization import serialize_message
 
-    from ibev_energy import bag as bagio
+    from ibev_energy.monitor import bag as bagio
 
     meta = {"rate_hz": spec.rate_hz, "origin_ns": 0, "time_mode": "sim",
             "namespace": namespace, "model": "synthetic", "cycle": spec.cycle}

@@ -24,9 +24,9 @@ Example (every key optional)::
 
 Scenario keys (in ``base`` as one value, in ``axes`` as a list or grid): ``model``,
 ``plant``, ``cycle``, ``estimator``, ``controller``, ``noise``, ``seed``, ``rate_hz``,
-``r_ww``, ``r_vv``, ``grade_frac``, ``vehicle``, ``design`` (:class:`ibev_energy.runner.
+``r_ww``, ``r_vv``, ``grade_frac``, ``vehicle``, ``design`` (:class:`ibev_energy.offline.runner.
 Scenario`). Vehicle parameters are named ``section.field`` as in the vehicle file; the
-file's derived values and computed properties are refused (:mod:`ibev_energy.overrides`).
+file's derived values and computed properties are refused (:mod:`ibev_energy.offline.overrides`).
 
 Everything is checked before a run starts; :class:`SpecError` names the key, the value and
 what is accepted. The runs come out in a fixed order (axes nested in file order, then the
@@ -44,9 +44,9 @@ from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple
 
 import numpy as np
 
-from ibev_energy import overrides as ov
-from ibev_energy.scenario import (CONTROLLERS, DESIGNS, ESTIMATORS, MODELS, Scenario,
-                                  vehicle_params)
+from ibev_energy.offline import overrides as ov
+from ibev_energy.offline.scenario import (CONTROLLERS, DESIGNS, ESTIMATORS, MODELS, Scenario,
+                                          vehicle_params)
 from ibev_msgs_py import catalogue
 
 TOP_KEYS = ("base", "axes", "sample")
@@ -408,7 +408,7 @@ def _check_params(scenarios: Sequence[Scenario], names: Sequence[str], fixed, ax
                   sample_names) -> None:
     """Every parameter name accepted on every vehicle it is applied to, then every run's
     vehicle resolved (ranges and cross-field checks), before anything runs."""
-    from ibev_energy.scenario import _default_set  # the sets a run without a file uses
+    from ibev_energy.offline.scenario import _default_set  # the sets a run without a file uses
     bases: Dict[Tuple[Optional[str], str], Any] = {}
     for sc in scenarios:
         dm, pl = sc.resolved()

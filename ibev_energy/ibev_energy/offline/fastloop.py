@@ -1,6 +1,6 @@
 """The fused closed loop: plant kernel, estimator, controller and statistics in one compiled loop.
 
-Same scenario, same objects as :mod:`ibev_energy.runner` (the reference engine), same step
+Same scenario, same objects as :mod:`ibev_energy.offline.runner` (the reference engine), same step
 order. Every law is called, not restated: the plant's kernels
 (``ibev_plant.kernels.rk4_step_inplace``, ``signals``), the estimator kernels
 (``ibev_estimator.kernels``) and the control-law kernels (``ibev_controller.kernels``) that
@@ -52,10 +52,10 @@ from ibev_controller import kernels as CK
 from ibev_estimator import kernels as EK
 from ibev_plant import kernels as K
 
-from ibev_energy import dq_kernels as DQ
-from ibev_energy.scenario import (RunResult, RunStats, Scenario, Setup, build,
-                                  drive_quality_of, estimation_error_of, make_report,
-                                  trace_columns)
+from ibev_energy.metrics import dq_kernels as DQ
+from ibev_energy.offline.scenario import (RunResult, RunStats, Scenario, Setup, build,
+                                          drive_quality_of, estimation_error_of, make_report,
+                                          trace_columns)
 
 #: Steps per compiled chunk (progress / trace granularity).
 CHUNK = 20000
@@ -304,7 +304,7 @@ _ORDER = ("model_id", "torque_out", "p", "n_sub", "x", "work", "sig", "up", "ref
 def run_setup(setup: Setup, trace_path=None,
               progress: Optional[Callable[[int, int], None]] = None):
     """Run the fused loop on a built setup; returns ``(energy dict, RunStats, final x)``."""
-    from ibev_energy.trace import TraceWriter
+    from ibev_energy.offline.trace import TraceWriter
     from ibev_plant.models import ENERGY_LABELS
 
     why = supports(setup)
@@ -375,8 +375,8 @@ def run_fast(scenario: Scenario, trace_path=None,
     Falls back to the reference engine (report field ``engine`` says which ran) when
     numba is missing or :func:`supports` says the fast loop cannot replay the setup exactly.
     """
-    from ibev_energy.reference_engine import reference_loop
-    from ibev_energy.scenario import import_cores
+    from ibev_energy.offline.reference_engine import reference_loop
+    from ibev_energy.offline.scenario import import_cores
 
     import_cores()
     load_compiled()

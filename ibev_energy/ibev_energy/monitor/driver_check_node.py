@@ -5,7 +5,7 @@ load-dependent time: measured up to 2 s on the loaded test machine), waiting at 
 seconds for a first one, so the listen ends after at most 2 S (+ at most ``DRAIN_S``).
 
 Thin: one raw subscription per watched contract topic (the bytes go to
-:class:`ibev_energy.driver_check.DriverCheck`, which deserializes and checks each message
+:class:`ibev_energy.monitor.driver_check.DriverCheck`, which deserializes and checks each message
 once), the graph polled for the publishers' offered QoS (``get_publishers_info_by_topic``)
 and the driver's subscriptions (``control/command``, ``reference/end``). It never waits
 longer than the listen time; Ctrl-C (or SIGTERM) ends the listen early and the report of
@@ -24,10 +24,10 @@ from rclpy.executors import SingleThreadedExecutor
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.signals import SignalHandlerOptions
 
-from ibev_energy import bag as bagio
-from ibev_energy.driver_check import (SUBSCRIBED_TOPICS, CheckConfig, DriverCheck,
-                                      Endpoint, DRIVER_TOPICS, OPTIONAL_TOPICS,
-                                      SIM_ONLY_TOPICS, START_TOPIC)
+from ibev_energy.monitor import bag as bagio
+from ibev_energy.monitor.driver_check import (SUBSCRIBED_TOPICS, CheckConfig, DriverCheck,
+                                              Endpoint, DRIVER_TOPICS, OPTIONAL_TOPICS,
+                                              SIM_ONLY_TOPICS, START_TOPIC)
 from ibev_msgs_py import contract
 from ibev_msgs_py.ros import default_environment
 

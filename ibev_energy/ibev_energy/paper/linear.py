@@ -26,7 +26,7 @@ import numpy as np
 import scipy.linalg
 
 from ibev_msgs_py import catalogue
-from ibev_energy.repro_verdict import (NOT_REPRODUCED, NOT_REPRODUCIBLE, REPRODUCED,
+from ibev_energy.paper.verdict import (NOT_REPRODUCED, NOT_REPRODUCIBLE, REPRODUCED,
                                        compare_block, compare_value, entry_class,
                                        find_identity_slot, integrator_identity, print_unit)
 
@@ -124,7 +124,7 @@ def is_structural(block: str, label: str) -> bool:
 
 def classify_entries(name: str, verdicts: Dict[str, dict], xop: Optional[dict],
                      vehicle: str = DEFAULT_VEHICLE) -> Dict[str, Dict[str, int]]:
-    """Add ``class`` (:data:`repro_verdict.ENTRY_CLASSES`) to every entry of the printed
+    """Add ``class`` (:data:`verdict.ENTRY_CLASSES`) to every entry of the printed
     blocks in place; return ``{class: {verdict: count}}``."""
     circ = circular_entries(name, vehicle)
     counts: Dict[str, Dict[str, int]] = {}
@@ -522,11 +522,11 @@ def slot_reading(name: str, k_p: np.ndarray, slot: int, q: Sequence[float], r: f
         t = np.linspace(0.0, 30.0, 30001)
         _t, y = step(StateSpace(A_cl, e_r[:, None], np.concatenate([C, [0.0]])[None, :],
                                 np.zeros((1, 1))), T=t)
-        from ibev_energy.repro_runs import settling_time
+        from ibev_energy.paper.runs import settling_time
         settle = settling_time(t, y, y[-1])
     printed_pole = -1.35
     near = complex(poles[np.argmin(np.abs(poles - printed_pole))])
-    from ibev_energy.repro_verdict import transient_verdict
+    from ibev_energy.paper.verdict import transient_verdict
     pole_cmp = compare_value(near.real if abs(near.imag) < 1e-9 else None, printed_pole,
                              unavailable_reason="nearest loop pole is complex")
     st_cmp = transient_verdict(settle, paper.FACTS["settling_time_s"].get(name, 4.0),

@@ -1,6 +1,7 @@
 """A closed-loop run, built: the scenario, its vehicle, the design, the objects of one run
-and the report (pure: no DDS). Both offline engines (:mod:`ibev_energy.reference_engine`,
-:mod:`ibev_energy.fastloop`) run what :func:`build` returns; :mod:`ibev_energy.runner` picks one.
+and the report (pure: no DDS). Both offline engines
+(:mod:`ibev_energy.offline.reference_engine`, :mod:`ibev_energy.offline.fastloop`) run what
+:func:`build` returns; :mod:`ibev_energy.offline.runner` picks one.
 
 Construction (:func:`build`): the plant ``Plant(make_model(plant), default_params_for(plant),
 dt_s, NoiseSpec(r_vv, noise), seed)``; the design ``linearize(design_model,
@@ -42,8 +43,8 @@ import numpy as np
 
 # STANDSTILL_MPS: the standstill threshold of lqi_ff (m/s), defined with the law, re-exported
 from ibev_controller.lqi import STANDSTILL_MPS  # noqa: F401
-from ibev_energy import overrides as ov
-from ibev_energy.indices import EnergyTotals
+from ibev_energy.offline import overrides as ov
+from ibev_energy.metrics.indices import EnergyTotals
 from ibev_msgs_py import catalogue, provenance
 
 #: The twelve design models a run accepts, and the choices of a run (the catalogue's).
@@ -111,7 +112,7 @@ class Scenario:
         model's default set (``ibev_plant.models.default_params_for``).
     overrides : tuple of (str, float)
         Vehicle parameters replaced by name (``(("vehicle.m_v_kg", 800.0),)``, see
-        :mod:`ibev_energy.overrides`); a mapping is accepted and stored as sorted pairs.
+        :mod:`ibev_energy.offline.overrides`); a mapping is accepted and stored as sorted pairs.
     design : {"redesign", "nominal"}
         ``redesign``: linearization and controller design on the run's vehicle (``vehicle``
         and ``overrides``); ``nominal``: on the design model's default set, as if the
@@ -373,9 +374,9 @@ class RunStats:
     distance_m: float = 0.0
     soc_start: float = float("nan")
     soc_end: float = float("nan")
-    #: ``ibev_energy.drive_quality.DriveQuality`` fed by the engine (None: not measured)
+    #: ``ibev_energy.metrics.drive_quality.DriveQuality`` fed by the engine (None: not measured)
     dq: Any = None
-    #: ``ibev_energy.estimation_error.EstimationError`` (None: no estimator)
+    #: ``ibev_energy.metrics.estimation_error.EstimationError`` (None: no estimator)
     ee: Any = None
 
 
@@ -423,7 +424,7 @@ def make_report(setup: Setup, energy: Dict[str, float], stats: RunStats, wall_s:
 
 def drive_quality_of(setup: Setup):
     """A fresh drive-quality accumulator for a run, fed by an engine step by step."""
-    from ibev_energy.drive_quality import DriveQuality
+    from ibev_energy.metrics.drive_quality import DriveQuality
 
     vq = vehicle_quality_of(setup)
     return DriveQuality(None, setup.dt_s, vq.road_load, wltc=vq.wltc)
@@ -431,7 +432,7 @@ def drive_quality_of(setup: Setup):
 
 def vehicle_quality_of(setup: Setup):
     """Road load, rated power and WLTC check of the run's plant vehicle."""
-    from ibev_energy.drive_quality import vehicle_quality
+    from ibev_energy.metrics.drive_quality import vehicle_quality
 
     return vehicle_quality(setup.params_plant, setup.plant_model,
                            getattr(setup.cycle, "name", setup.scenario.cycle))
@@ -439,7 +440,7 @@ def vehicle_quality_of(setup: Setup):
 
 def estimation_error_of(setup: Setup):
     """Estimation-error statistics of a run (None without an estimator)."""
-    from ibev_energy.estimation_error import EstimationError
+    from ibev_energy.metrics.estimation_error import EstimationError
 
     if setup.estimator is None:
         return None
@@ -449,7 +450,7 @@ def estimation_error_of(setup: Setup):
 
 def quality_blocks(setup: Setup, stats: RunStats) -> Dict[str, Any]:
     """The :data:`REPORT_BLOCKS` of a run from what its engine accumulated."""
-    from ibev_energy.drive_quality import report_block
+    from ibev_energy.metrics.drive_quality import report_block
 
     ee = stats.ee
     return {

@@ -16,7 +16,7 @@ choices: ``docs/drive_quality.md``):
 * **WLTC class** of the vehicle from its power-to-mass ratio, with a warning when the cycle
   driven is of a higher class.
 
-Every rule is computed once, by the compiled streaming kernel :mod:`ibev_energy.dq_kernels`
+Every rule is computed once, by the compiled streaming kernel :mod:`ibev_energy.metrics.dq_kernels`
 (flat arrays, one state vector whose size is set by the window and dt, never by the run's
 length). This module is its Python face: validation, the result types, the report block,
 road load and WLTC class. :class:`DriveQuality` takes one control step at a time (the
@@ -34,7 +34,7 @@ from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple, Union
 
 import numpy as np
 
-from ibev_energy import dq_kernels as K
+from ibev_energy.metrics import dq_kernels as K
 
 #: km/h per m/s.
 KMH_PER_MPS = 3.6
