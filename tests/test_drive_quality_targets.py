@@ -25,7 +25,7 @@ import math
 import numpy as np
 import pytest
 
-from ibev_energy import drive_quality as dq
+from ibev_energy.metrics import drive_quality as dq
 
 DEFAULT = ("lqi_ff", "kalman_im")
 PAPER = ("lqi", "kalman")
@@ -53,10 +53,10 @@ def _naive(setup):
 def drive(model, cycle, law, tmp="/tmp"):
     """(report, trace columns as arrays, drive-quality block, i_max_a) of one fast run."""
     import tempfile
-    from ibev_energy import fastloop
-    from ibev_energy.runner import Scenario, run_scenario
-    from ibev_energy.scenario import build, make_report
-    from ibev_energy.trace import read_trace
+    from ibev_energy.offline import fastloop
+    from ibev_energy.offline.runner import Scenario, run_scenario
+    from ibev_energy.offline.scenario import build, make_report
+    from ibev_energy.offline.trace import read_trace
     from ibev_plant.models import default_params_for
 
     controller, estimator = law[:2]

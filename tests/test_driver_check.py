@@ -1,8 +1,8 @@
-"""``ibev-check-driver``: the driver contract checker (``ibev_energy.driver_check``).
+"""``ibev-check-driver``: the driver contract checker (``ibev_energy.monitor.driver_check``).
 
 The core is fed constructed streams: a good driver (every check ok) and, per check, one
 counter-example that breaks exactly that check. The ``--bag`` mode runs on bags written by
-``ibev_energy.monitor_synth.write_synthetic_bag``; the live mode (slow) listens to the
+``ibev_energy.monitor.monitor_synth.write_synthetic_bag``; the live mode (slow) listens to the
 contract-only driver of ``tests/test_ros_swap.py`` in a process of its own.
 """
 
@@ -15,9 +15,9 @@ from pathlib import Path
 import pytest
 
 from ibev_msgs_py import contract, convert, jsonio, procs, validate
-from ibev_energy import driver_check as dc
-from ibev_energy import driver_check_cli as cli
-from ibev_energy.driver_check import CheckConfig, DriverCheck, Endpoint
+from ibev_energy.monitor import driver_check as dc
+from ibev_energy.monitor import driver_check_cli as cli
+from ibev_energy.monitor.driver_check import CheckConfig, DriverCheck, Endpoint
 
 RATE_HZ = 50.0
 DT_NS = contract.dt_ns_from_rate(RATE_HZ)
@@ -398,7 +398,7 @@ def test_config_errors_name_the_field():
 
 # --------------------------------------------------------------------------- --bag
 def _bag(tmp_path, name, messages=None, n_steps=60):
-    from ibev_energy.monitor_synth import SynthSpec, synthetic_run, write_synthetic_bag
+    from ibev_energy.monitor.monitor_synth import SynthSpec, synthetic_run, write_synthetic_bag
 
     spec = SynthSpec(n_steps=n_steps)
     path = tmp_path / name

@@ -25,7 +25,7 @@ def _ibev_sim():
     if os.path.exists(exe):
         return [exe]
     found = shutil.which("ibev-sim")
-    return [found] if found else [sys.executable, "-m", "ibev_energy.sim_cli"]
+    return [found] if found else [sys.executable, "-m", "ibev_energy.offline.sim_cli"]
 
 
 @pytest.mark.parametrize("model,estimator", [("IMK-1", "kalman")])
@@ -63,7 +63,7 @@ def test_wltc3b_fast_engine_equals_reference_and_plant_books(controller):
     # Whole WLTC 3b at 100 Hz (180,000 steps), Kalman filter (with lqi: the paper's pair):
     # the fused loop and the Python loop over the core objects give the same report; E4 is
     # the Plant's own books.
-    from ibev_energy.runner import Scenario, run_scenario
+    from ibev_energy.offline.runner import Scenario, run_scenario
     sc = Scenario(model="IMK-1", cycle="wltc3b", estimator="kalman", controller=controller)
     ref = run_scenario(sc, engine="reference")
     fast = run_scenario(sc, engine="fast")

@@ -12,7 +12,7 @@ CYCLE = "time_s,speed_kmh\n0,0\n1,10\n2,10\n"
 
 
 def _offline(**kw):
-    from ibev_energy.runner import Scenario, run_scenario
+    from ibev_energy.offline.runner import Scenario, run_scenario
     return run_scenario(Scenario(model="IMK-1", cycle="flat", **kw), engine="reference").report
 
 
@@ -25,7 +25,7 @@ def test_offline_report_hash_follows_the_scenario():
 
 @pytest.fixture(scope="module")
 def planned(tmp_path_factory):
-    from ibev_energy import composed
+    from ibev_energy.monitor import composed
     from ibev_plant.linearize import linearize
 
     base = tmp_path_factory.mktemp("plan")
@@ -55,7 +55,7 @@ def test_the_plan_hash_ignores_the_run_directory_and_sees_the_seed(planned):
 
 
 def test_a_monitor_started_by_hand_reports_its_own_code():
-    from ibev_energy.monitor_node import MonitorNodeParams as MonitorParams
+    from ibev_energy.monitor.monitor_node import MonitorNodeParams as MonitorParams
     import tempfile
     with tempfile.TemporaryDirectory() as d:
         sc = MonitorParams(run_dir=d).scenario()

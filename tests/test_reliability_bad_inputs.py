@@ -439,8 +439,8 @@ def _with_injector(block, name):
 def run_loop(base: Path, mode: str):
     """One run of the loop: ``clean``, ``bad`` (with the monitor) or ``ahead`` (without)."""
     from ibev_controller.node import ControllerNode, ControllerNodeParams
-    from ibev_energy import composed
-    from ibev_energy.monitor_node import EnergyMonitor, MonitorNodeParams
+    from ibev_energy.monitor import composed
+    from ibev_energy.monitor.monitor_node import EnergyMonitor, MonitorNodeParams
     from ibev_estimator.node import EstimatorNode, EstimatorNodeParams
     from ibev_plant.node import PlantNode, PlantNodeParams
     from ibev_profiles.node import ProfileNode, ProfileParams
@@ -598,8 +598,8 @@ def test_energies_are_those_of_the_clean_run(runs):
 
 
 def test_bag_holds_every_step_once_plus_the_rejected_injections(runs):
-    from ibev_energy import analyse
-    from ibev_energy import bag as bagio
+    from ibev_energy.monitor import analyse
+    from ibev_energy.monitor import bag as bagio
 
     r = runs["bad"]
     rep, n = r.report, r.n_steps

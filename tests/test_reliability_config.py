@@ -145,7 +145,7 @@ def linear_model(tmp_path_factory):
 
 
 def plan(tmp_path, linear_model, overrides=None, **kw):
-    from ibev_energy.composed import plan as composed_plan
+    from ibev_energy.monitor.composed import plan as composed_plan
     args = dict(model="IMK-1", cycle="flat", estimator="kalman", rate_hz=100.0, noise=False,
                 seed=0)
     args.update(kw)
@@ -166,7 +166,7 @@ def plan(tmp_path, linear_model, overrides=None, **kw):
 def test_plan_validates_every_node_before_start(tmp_path, linear_model, node, param, value,
                                                 fragment):
     import yaml
-    from ibev_energy.composed import ConfigError
+    from ibev_energy.monitor.composed import ConfigError
     p = params_file(tmp_path / "p.yaml", yaml.safe_dump(
         {f"/**/{node}": {"ros__parameters": {param: value}}}))
     with pytest.raises(ConfigError, match=f"node {node}: ") as info:
@@ -195,7 +195,7 @@ def test_plan_merges_overrides_over_defaults_and_resolves_the_vehicle(tmp_path, 
 
 @pytest.mark.parametrize("case", sorted(PARAMS_CASES))
 def test_params_file_errors_in_plan(tmp_path, linear_model, case):
-    from ibev_energy.composed import ConfigError
+    from ibev_energy.monitor.composed import ConfigError
     text, fragments = PARAMS_CASES[case]
     with pytest.raises(ConfigError) as info:
         plan(tmp_path, linear_model, overrides=params_file(tmp_path / "p.yaml", text))
@@ -205,7 +205,7 @@ def test_params_file_errors_in_plan(tmp_path, linear_model, case):
 
 
 def test_plan_malformed_vehicle_file_names_file_and_line(tmp_path, linear_model):
-    from ibev_energy.composed import ConfigError
+    from ibev_energy.monitor.composed import ConfigError
     bad = vehicle_with(tmp_path, "gear:\n", "gear:\n  n_g: {value: [1.3,\n")
     p = params_file(tmp_path / "p.yaml",
                     f"/**/plant:\n  ros__parameters:\n    params_path: {bad}\n")

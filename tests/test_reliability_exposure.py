@@ -50,7 +50,7 @@ PATHY_TEXT = re.compile(r"\b(file|path|directory|dir|csv|yaml|json)\b", re.I)
 
 
 def node_classes():
-    from ibev_energy.composed import node_params_classes
+    from ibev_energy.monitor.composed import node_params_classes
     return node_params_classes()
 
 
@@ -174,14 +174,14 @@ def test_the_suite_never_runs_on_the_default_domain():
 @pytest.mark.parametrize("field", ["bag_name", "report_name", "progress_name"])
 @pytest.mark.parametrize("value", ["../x", "/tmp/x", "a/b", "..", ".", "", "a\\b"])
 def test_monitor_names_cannot_leave_the_run_directory(tmp_path, field, value):
-    from ibev_energy.monitor_node import MonitorNodeParams
+    from ibev_energy.monitor.monitor_node import MonitorNodeParams
     with pytest.raises(ValueError, match=rf"{field}: .* is not accepted; accepted: a plain "
                                          r"file name inside run_dir"):
         MonitorNodeParams(run_dir=str(tmp_path), **{field: value})
 
 
 def test_monitor_accepts_plain_names_and_a_run_dir_it_may_create(tmp_path):
-    from ibev_energy.monitor_node import MonitorNodeParams
+    from ibev_energy.monitor.monitor_node import MonitorNodeParams
     p = MonitorNodeParams(run_dir=str(tmp_path), bag_name="bag2", report_name="r.json")
     assert (p.bag_name, p.report_name) == ("bag2", "r.json")
     MonitorNodeParams(run_dir=str(tmp_path / "runs" / "car"))   # the node creates it
@@ -225,7 +225,7 @@ def test_only_the_monitor_writes_files():
                 if writes.search(line) and not line.strip().startswith("#")
                 and ".replace(\"" not in line and ".replace('" not in line]
         assert not hits, (path.name, hits)
-    monitor = (ROOT / "ibev_energy/ibev_energy/monitor_node.py").read_text()
+    monitor = (ROOT / "ibev_energy/ibev_energy/monitor/monitor_node.py").read_text()
     assert "self.run_dir / p.bag_name" in monitor and "self.run_dir / p.report_name" in monitor
     assert "is outside run_dir" in monitor  # the resolved targets are checked as well
 
@@ -246,7 +246,7 @@ def test_security_doc_says_how_to_enable_sros2():
 def test_params_file_cannot_move_the_run_directory(tmp_path):
     """``run_cycle.sh --params`` cannot set ``run_dir``: ``composed plan`` owns it."""
     import json
-    from ibev_energy.composed import ConfigError, plan
+    from ibev_energy.monitor.composed import ConfigError, plan
     from ibev_plant.linearize import linearize
     lin = tmp_path / "linear_model.json"
     lin.write_text(json.dumps(linearize("IMK-1").to_dict()))

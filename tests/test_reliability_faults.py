@@ -91,7 +91,7 @@ def test_watchdog_parameters_are_validated():
 
 
 def test_mark_incomplete_fields_and_minimal_report(tmp_path):
-    from ibev_energy.analyse import mark_incomplete, mark_main
+    from ibev_energy.monitor.analyse import mark_incomplete, mark_main
 
     rep = mark_incomplete({"last_step": 99, "E4_Wh": 1.5}, 400,
                           [("estimator", 11, 137), ("plant", 12, 3)],
@@ -352,7 +352,7 @@ class Run:
             rclpy.try_shutdown(context=ctx)
 
     def commands_in_bag(self) -> int:
-        from ibev_energy import bag as bagio
+        from ibev_energy.monitor import bag as bagio
         try:
             return sum(1 for topic, *_ in bagio.iter_messages(self.out / "bag")
                        if topic == "/control/command")

@@ -73,7 +73,7 @@ EXACT = ("duration_s", "distance_km", "J1", "J2", "J3", "J4", "E1_V2s", "E2_Wh",
 
 
 def slow_monitor_class():
-    from ibev_energy.monitor_node import EnergyMonitor
+    from ibev_energy.monitor.monitor_node import EnergyMonitor
 
     class SlowMonitor(EnergyMonitor):
         """The energy monitor with a slow ``plant/energy`` callback (and one stall)."""
@@ -111,8 +111,8 @@ class Run:
 
     def __init__(self, base: Path, name: str, flow: bool, monitor_params=None, **monitor_kw):
         from ibev_controller.node import ControllerNode, ControllerNodeParams
-        from ibev_energy import composed
-        from ibev_energy.monitor_node import MonitorNodeParams
+        from ibev_energy.monitor import composed
+        from ibev_energy.monitor.monitor_node import MonitorNodeParams
         from ibev_estimator.node import EstimatorNode, EstimatorNodeParams
         from ibev_plant.node import PlantNode, PlantNodeParams
         from ibev_profiles.node import ProfileNode, ProfileParams
@@ -200,7 +200,7 @@ def base(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def offline(base):
-    from ibev_energy.runner import Scenario, run_scenario
+    from ibev_energy.offline.runner import Scenario, run_scenario
     return run_scenario(Scenario(model="IMK-1", cycle=str(base / "flow.csv"),
                                  estimator="kalman", rate_hz=RATE_HZ)).report
 
@@ -283,7 +283,7 @@ def test_flow_control_parameters_are_validated():
 
 
 def test_plan_sets_the_window_only_with_the_monitor_in_sim_mode(base, tmp_path):
-    from ibev_energy import composed
+    from ibev_energy.monitor import composed
 
     def plant_block(out, **kw):
         composed.plan("IMK-1", str(base / "flow.csv"), "kalman", RATE_HZ, False, 0,
@@ -309,7 +309,7 @@ def test_plan_sets_the_window_only_with_the_monitor_in_sim_mode(base, tmp_path):
 @pytest.mark.parametrize("mode,depth,expected", [("sim", 0, 100), ("realtime", 0, 1000),
                                                  ("realtime", 300, 300)])
 def test_monitor_history_depth_by_mode(tmp_path, mode, depth, expected):
-    from ibev_energy.monitor_node import EnergyMonitor, MonitorNodeParams
+    from ibev_energy.monitor.monitor_node import EnergyMonitor, MonitorNodeParams
     ctx = rclpy.Context()
     domain, lock = procs.hold_ros_domain()
     rclpy.init(context=ctx, domain_id=domain)

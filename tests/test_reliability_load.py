@@ -68,7 +68,7 @@ def bag_steps(bag: Path):
 @pytest.mark.slow
 @pytest.mark.ros
 def test_four_namespaced_vehicles_in_one_domain(tmp_path, ros_env):
-    from ibev_energy.runner import Scenario, run_scenario
+    from ibev_energy.offline.runner import Scenario, run_scenario
     from ibev_msgs_py import contract
 
     env = ros_env()

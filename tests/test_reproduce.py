@@ -6,9 +6,9 @@ import math
 import numpy as np
 import pytest
 
-from ibev_energy import repro_verdict as rv
-from ibev_energy.repro_minimum import MinimumParams, minimum_both, physical_minimum
-from ibev_energy.repro_runs import SPEED_MODELS, TABLE3_CASES, JobResult
+from ibev_energy.paper import verdict as rv
+from ibev_energy.paper.minimum import MinimumParams, minimum_both, physical_minimum
+from ibev_energy.paper.runs import SPEED_MODELS, TABLE3_CASES, JobResult
 
 
 # --------------------------------------------------------------------------- verdict rules
@@ -104,7 +104,7 @@ def test_percent_reduction():
 
 # --------------------------------------------------------------------------- gains, Kalman
 def test_smk1_gain_reproduced_only_with_the_reading_fixes():
-    from ibev_energy.repro_linear import gains_for_model
+    from ibev_energy.paper.linear import gains_for_model
 
     g = gains_for_model("SMK-1")
     assert g["identity"]["holds"]
@@ -117,7 +117,7 @@ def test_smk1_gain_reproduced_only_with_the_reading_fixes():
 
 @pytest.mark.parametrize("model", ["SMK-2", "IMK-2", "IMK-3", "IMK-4"])
 def test_integrator_identity_rules_out_printed_gains(model):
-    from ibev_energy.repro_linear import gains_for_model
+    from ibev_energy.paper.linear import gains_for_model
 
     g = gains_for_model(model)
     assert g["verdict"] == rv.NOT_REPRODUCIBLE
@@ -125,7 +125,7 @@ def test_integrator_identity_rules_out_printed_gains(model):
 
 
 def test_imk1_literal_are_has_no_stabilizing_solution_and_identity_slot():
-    from ibev_energy.repro_linear import gains_for_model
+    from ibev_energy.paper.linear import gains_for_model
 
     g = gains_for_model("IMK-1")
     assert g["candidates"]["printed_literal"]["K"] is None
@@ -135,7 +135,7 @@ def test_imk1_literal_are_has_no_stabilizing_solution_and_identity_slot():
 
 
 def test_kalman_gain_verdict():
-    from ibev_energy.repro_linear import kalman_section
+    from ibev_energy.paper.linear import kalman_section
 
     k = kalman_section()
     assert k["literal"]["cmp"]["verdict"] == rv.NOT_REPRODUCED
@@ -237,7 +237,7 @@ def _fake_results(table2_offset):
 
 @pytest.mark.parametrize("offset, verdict", [(0.4, rv.REPRODUCED), (0.6, rv.NOT_REPRODUCED)])
 def test_table2_verdicts_from_plain_data(offset, verdict):
-    from ibev_energy.reproduce import section_table2
+    from ibev_energy.paper.reproduce import section_table2
 
     sec = section_table2(_fake_results(offset), ["flat"])
     for m in SPEED_MODELS:
@@ -246,7 +246,7 @@ def test_table2_verdicts_from_plain_data(offset, verdict):
 
 
 def test_missing_runs_are_not_available_never_filled(tmp_path):
-    from ibev_energy.reproduce import build_report
+    from ibev_energy.paper.reproduce import build_report
 
     doc = build_report(str(tmp_path), profiles=["flat"], quiet=True, results={},
                        vehicles=["molina_itb3"])
@@ -265,7 +265,7 @@ def test_missing_runs_are_not_available_never_filled(tmp_path):
 def reduced_report(tmp_path_factory):
     """The flat profile on the vehicle-plausible set: main() returns 1 when any run fails,
     so a failing run fails every test below."""
-    from ibev_energy.reproduce import main
+    from ibev_energy.paper.reproduce import main
 
     out = tmp_path_factory.mktemp("repro")
     assert main(["--out", str(out), "--profiles", "flat", "--vehicles", "molina_itb3",
@@ -277,8 +277,8 @@ def reduced_report(tmp_path_factory):
 
 @pytest.mark.slow
 def test_reproduce_exits_1_when_a_run_fails(tmp_path, monkeypatch):
-    from ibev_energy import reproduce
-    from ibev_energy.repro_runs import JobResult
+    from ibev_energy.paper import reproduce
+    from ibev_energy.paper.runs import JobResult
 
     def fake_run_all(jobs, n_workers=2, progress=None):
         return {j.key: JobResult(j.key, j.group, j.fields, False, error="RuntimeError: boom")
@@ -382,7 +382,7 @@ def test_reduced_run_figures_exist_or_say_why(reduced_report):
 
 
 def test_drivable_trace_respects_the_current_limit_and_keeps_a_feasible_trace():
-    from ibev_energy.repro_minimum import drivable_trace
+    from ibev_energy.paper.minimum import drivable_trace
 
     p = _params(current_limit_a=700.0)
     t, v = np.array([0.0, 1.0, 20.0]), np.array([0.0, 16.7, 16.7])
@@ -398,7 +398,7 @@ def test_drivable_trace_respects_the_current_limit_and_keeps_a_feasible_trace():
 
 
 def test_settling_time_of_a_first_order_response():
-    from ibev_energy.repro_runs import settling_time
+    from ibev_energy.paper.runs import settling_time
 
     t = np.linspace(0.0, 10.0, 10001)
     y = 1.0 - np.exp(-t / 0.5)
@@ -410,7 +410,7 @@ def test_settling_time_of_a_first_order_response():
 def test_printed_claims_checked_against_the_printed_table_finds_swapped_labels():
     """Pure paper data: the li-ion vs lead-acid J2-J4 figures follow from the flexible vs
     rigid IMK rows of Table 2 and vice versa (ratio of sums over all three profiles)."""
-    from ibev_energy.reproduce import section_claims
+    from ibev_energy.paper.reproduce import section_claims
 
     data = section_claims({}, ["flat", "nedc", "wltp"])["data"]
     for j in ("J2", "J3", "J4"):
@@ -424,7 +424,7 @@ def test_printed_claims_checked_against_the_printed_table_finds_swapped_labels()
 
 
 def test_count_verdicts_counts_printed_entries_only():
-    from ibev_energy.reproduce import count_verdicts
+    from ibev_energy.paper.reproduce import count_verdicts
 
     data = {"m": {"entries": [{"printed": 1.0, "verdict": rv.REPRODUCED},
                               {"printed": 2.0, "verdict": rv.NOT_REPRODUCED}],
@@ -460,7 +460,7 @@ def test_entry_classes(printed, structural, circular, cls):
 
 
 def test_circular_entries_are_the_fitted_features():
-    from ibev_energy.repro_linear import circular_entries, is_structural
+    from ibev_energy.paper.linear import circular_entries, is_structural
 
     c = circular_entries("IMK-1", "paper_fit")
     assert ("A", "omega_m<-omega_m") in c and ("A", "omega_m<-i_m") in c  # a11, a12*a21
@@ -513,7 +513,7 @@ def _plant(name="molina_itb3_liion"):
 def test_run_lower_bound_is_below_following_any_trace_of_that_distance():
     """Random traces from rest covering D in T: following each exactly (perfect regen, the
     model's losses) never costs less than the bound; a constant-speed trace is close."""
-    from ibev_energy.repro_minimum import params_from_plant, run_lower_bound
+    from ibev_energy.paper.minimum import params_from_plant, run_lower_bound
 
     prm = _plant()
     mp, _ = params_from_plant(prm)
@@ -540,7 +540,7 @@ def test_following_the_trace_is_not_a_lower_bound_but_the_bound_is():
     """Counter-example for the old 'physical minimum': a run that lags the trace (covers
     less distance) can use less than following the trace; the bound at its own distance
     still holds for it."""
-    from ibev_energy.repro_minimum import params_from_plant, run_lower_bound
+    from ibev_energy.paper.minimum import params_from_plant, run_lower_bound
 
     prm = _plant()
     mp, _ = params_from_plant(prm)
@@ -555,8 +555,8 @@ def test_following_the_trace_is_not_a_lower_bound_but_the_bound_is():
 @pytest.mark.slow
 @pytest.mark.parametrize("model", ["IMK-1", "IMK-3"])
 def test_a_closed_loop_run_is_above_the_bound_at_its_distance(model):
-    from ibev_energy.repro_minimum import run_lower_bound
-    from ibev_energy.runner import Scenario, run_scenario
+    from ibev_energy.paper.minimum import run_lower_bound
+    from ibev_energy.offline.runner import Scenario, run_scenario
     from ibev_plant.params import vehicle_path
 
     for fam in ("molina_itb3", "paper_fit"):

@@ -10,9 +10,9 @@ import sys
 import numpy as np
 import pytest
 
-from ibev_energy import repro_ensemble as E
-from ibev_energy import repro_verdict as rv
-from ibev_energy.repro_runs import SPEED_MODELS, JobResult
+from ibev_energy.paper import ensemble as E
+from ibev_energy.paper import verdict as rv
+from ibev_energy.paper.runs import SPEED_MODELS, JobResult
 
 
 # --------------------------------------------------------------------------- sampler
@@ -184,7 +184,7 @@ def test_section_from_plain_data_writes_table_and_figures(tmp_path):
 def test_bad_options_exit_2_with_one_message(tmp_path, capsys, argv, match):
     import re
 
-    from ibev_energy.reproduce import main
+    from ibev_energy.paper.reproduce import main
     assert main(["--out", str(tmp_path / "r"), "--only", "ensemble", "--quiet"] + argv) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and re.search(match, err[0]), err
@@ -195,7 +195,7 @@ def test_bad_options_exit_2_with_one_message(tmp_path, capsys, argv, match):
 @pytest.mark.slow
 def test_small_real_ensemble_through_the_cli(tmp_path):
     out = tmp_path / "r"
-    cmd = [sys.executable, "-m", "ibev_energy.reproduce", "--out", str(out), "--only",
+    cmd = [sys.executable, "-m", "ibev_energy.paper.reproduce", "--out", str(out), "--only",
            "ensemble", "--ensemble", "2", "--profiles", "flat", "--jobs", "1", "--quiet"]
     env = dict(os.environ, MPLBACKEND="Agg")
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=240, env=env)

@@ -289,7 +289,7 @@ def test_plan_counts_the_motor_subscribers_and_sets_k_c(tmp_path, linear_model, 
                                                         ctl_kc):
     import yaml
 
-    from ibev_energy import composed
+    from ibev_energy.monitor import composed
     from ibev_plant.node import parse_expect
     from ibev_plant.params import default_params
     composed.plan("IMK-1", "flat", estimator, 100.0, False, 0, linear_model, tmp_path / "run",
@@ -338,7 +338,7 @@ def test_applied_input_kinds_refuse_a_missing_k_c_or_current_limit():
 def test_the_catalogue_names_the_cores_that_take_the_applied_duty():
     """``APPLIED_INPUT_*`` (what the planner and the nodes subscribe by) agree with the
     cores' own flags (what the offline engines switch on)."""
-    from ibev_energy.scenario import make_controller
+    from ibev_energy.offline.scenario import make_controller
     from ibev_estimator import make_estimator
     from ibev_msgs_py import catalogue
     from ibev_plant.linearize import linearize

@@ -2,7 +2,7 @@
 
 The monitor is spun in-process (own context, domain ids 170-199, LOCALHOST) against a
 player node written here that publishes the synthetic run of
-``ibev_energy.monitor_synth`` step by step, waiting (with timeouts) until the monitor has
+``ibev_energy.monitor.monitor_synth`` step by step, waiting (with timeouts) until the monitor has
 taken each step: no bare sleeps. The signal tests run the real console script.
 """
 
@@ -22,10 +22,11 @@ import rclpy  # noqa: E402
 from mcap.reader import make_reader  # noqa: E402
 from rosbags.rosbag2 import Reader  # noqa: E402
 
-from ibev_energy import analyse  # noqa: E402
-from ibev_energy import bag as bagio  # noqa: E402
-from ibev_energy.monitor_node import EnergyMonitor, MonitorNodeParams, _msg_class  # noqa: E402
-from ibev_energy.monitor_synth import SynthSpec, step_messages  # noqa: E402
+from ibev_energy.monitor import analyse  # noqa: E402
+from ibev_energy.monitor import bag as bagio  # noqa: E402
+from ibev_energy.monitor.monitor_node import (  # noqa: E402
+    EnergyMonitor, MonitorNodeParams, _msg_class)
+from ibev_energy.monitor.monitor_synth import SynthSpec, step_messages  # noqa: E402
 from ibev_msgs_py import contract, convert, procs  # noqa: E402
 from ibev_msgs_py.ros import topic_qos  # noqa: E402
 
@@ -138,7 +139,7 @@ def test_live_report_equals_bag_analysis(tmp_path, ros_domain, namespace):
 def test_the_last_estimate_after_the_final_books_is_awaited(tmp_path, ros_domain, late):
     """DDS does not order topics: the last estimate can come after the final plant/energy.
     The monitor waits for it (bounded by END_GRACE_S); one that never comes is counted."""
-    from ibev_energy.monitor_node import END_GRACE_S
+    from ibev_energy.monitor.monitor_node import END_GRACE_S
     spec = SynthSpec(n_steps=60)
     msgs = list(all_messages(spec))
     last_ns = (spec.n_steps - 1) * spec.dt_ns

@@ -70,7 +70,7 @@ def assert_blocks_match(rep, off, rel=1e-6):
 @pytest.fixture(scope="module")
 def offline(tmp_path_factory):
     """The cycle file, the offline reference engine's report and its per-step trace."""
-    from ibev_energy.runner import Scenario, run_scenario
+    from ibev_energy.offline.runner import Scenario, run_scenario
     base = tmp_path_factory.mktemp("stopgo")
     cycle = base / "stopgo.csv"
     cycle.write_text(STOP_GO)
@@ -92,7 +92,7 @@ def offline(tmp_path_factory):
 
 def bag_loop_values(bag: Path):
     """``{step: u_c}`` of ``control/command`` and ``{step: x_hat}`` of ``estimator/state``."""
-    from ibev_energy import bag as bagio
+    from ibev_energy.monitor import bag as bagio
     dt_ns = contract.dt_ns_from_rate(100.0)
     cmds, ests = {}, {}
     with Reader(bag) as r:

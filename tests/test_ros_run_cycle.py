@@ -16,7 +16,7 @@ ENERGY_KEYS = ("E1_V2s", "E2_Wh", "E3_Wh", "E4_Wh", "E4_traction_Wh", "E4_regen_
 
 @pytest.fixture(scope="module")
 def offline_flat():
-    from ibev_energy.runner import Scenario, run_scenario
+    from ibev_energy.offline.runner import Scenario, run_scenario
     return run_scenario(Scenario(model="IMK-1", cycle="flat", estimator="kalman",
                                  controller="lqi"), engine="reference").report
 

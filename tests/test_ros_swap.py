@@ -101,7 +101,7 @@ class FirstOrderDriver(IbevNode):
 def _bag_steps(run_dir, topic):
     """Steps of ``topic`` recorded in the run's bag, on the grid of the recorded
     ``plant/start`` (the ground truth of what arrived)."""
-    from ibev_energy.bag import deserialize, iter_contract_messages
+    from ibev_energy.monitor.bag import deserialize, iter_contract_messages
     from ibev_msgs_py.validate import stamp_of
     t0, stamps = None, []
     for name, msgtype, _t, raw in iter_contract_messages(run_dir / "bag"):
@@ -118,7 +118,7 @@ def _swap_run(tmp_path, ctx, start):
     """One realtime run with the driver; ``start``: ``wait`` (it waits for its
     subscribers), ``stream`` (it streams before the others exist), ``late_monitor``."""
     from ibev_controller.node import ControllerNode, ControllerNodeParams
-    from ibev_energy.monitor_node import EnergyMonitor, MonitorNodeParams
+    from ibev_energy.monitor.monitor_node import EnergyMonitor, MonitorNodeParams
     from ibev_estimator.node import EstimatorNode, EstimatorNodeParams
     from ibev_profiles.node import ProfileNode, ProfileParams
 

@@ -15,8 +15,8 @@ from pathlib import Path
 
 import pytest
 
-from ibev_energy.drive_quality import sweep_columns
-from ibev_energy.scenario import REPORT_BLOCKS
+from ibev_energy.metrics.drive_quality import sweep_columns
+from ibev_energy.offline.scenario import REPORT_BLOCKS
 from ibev_msgs_py import procs
 
 BIN = Path(sys.executable).parent
@@ -111,7 +111,7 @@ def _sim(args, tmp_path, name):
 
 
 def _serial(scenarios):
-    from ibev_energy.runner import run_scenario
+    from ibev_energy.offline.runner import run_scenario
     from ibev_msgs_py.jsonio import json_safe
     return [json_safe(run_scenario(sc, engine="fast").report) for sc in scenarios]
 
@@ -152,7 +152,7 @@ base:
 
 @pytest.mark.slow
 def test_scheduler_sweep_equals_the_serial_sweep_bit_for_bit(dask_cluster, tmp_path):
-    from ibev_energy.sweep_spec import load_spec
+    from ibev_energy.offline.sweep_spec import load_spec
     spec = _spec(tmp_path, SMALL_SPEC)
     out = tmp_path / "out"
     child = _sim(["--sweep", "--spec", spec, "--out", out, "--scheduler",
@@ -211,7 +211,7 @@ base:
     # everything after the kill came from the survivor
     assert {r["worker"] for r in journal[done_before + 1:]} <= {
         dask_cluster.worker_address(dask_cluster.workers[1])}
-    from ibev_energy.sweep_spec import load_spec
+    from ibev_energy.offline.sweep_spec import load_spec
     _assert_equal_reports(rows, _serial(load_spec(spec).scenarios))
 
 
@@ -282,7 +282,7 @@ base:
     ("axes:\n  vehicle.k_d: [0.4]\n", "axes.vehicle.k_d: 'vehicle.k_d' is computed from"),
 ])
 def test_a_bad_spec_is_refused_before_anything_runs(tmp_path, capsys, text, needle):
-    from ibev_energy import sim_cli
+    from ibev_energy.offline import sim_cli
     spec = _spec(tmp_path, text)
     out = tmp_path / "out"
     rc = sim_cli.main(["--sweep", "--spec", str(spec), "--out", str(out)])
@@ -294,7 +294,7 @@ def test_a_bad_spec_is_refused_before_anything_runs(tmp_path, capsys, text, need
 
 
 def test_a_spec_does_not_mix_with_the_axis_options(tmp_path, capsys):
-    from ibev_energy import sim_cli
+    from ibev_energy.offline import sim_cli
     spec = _spec(tmp_path, SMALL_SPEC)
     with pytest.raises(SystemExit) as exc:
         sim_cli.main(["--sweep", "--spec", str(spec), "--models", "IMK-1"])
@@ -303,7 +303,7 @@ def test_a_spec_does_not_mix_with_the_axis_options(tmp_path, capsys):
 
 
 def test_vehicle_option_runs_one_run_on_a_vehicle_file(heavy_vehicle, capsys):
-    from ibev_energy import sim_cli
+    from ibev_energy.offline import sim_cli
     from ibev_plant.params import DATA_DIR
     heavy = heavy_vehicle
 

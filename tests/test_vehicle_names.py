@@ -45,7 +45,7 @@ def test_a_file_path_is_accepted_and_an_unknown_name_lists_the_names(tmp_path):
 
 
 def test_ibev_sim_refuses_an_unknown_vehicle_with_the_names(capsys):
-    from ibev_energy import sim_cli
+    from ibev_energy.offline import sim_cli
 
     rc = sim_cli.main(["--model", "IMK-2", "--cycle", "flat", "--vehicle", "nope", "--quiet"])
     err = capsys.readouterr()
@@ -55,7 +55,7 @@ def test_ibev_sim_refuses_an_unknown_vehicle_with_the_names(capsys):
 
 
 def test_ibev_sim_lists_the_vehicles(capsys):
-    from ibev_energy import sim_cli
+    from ibev_energy.offline import sim_cli
 
     assert sim_cli.main(["--list-vehicles", "--json"]) == 0
     rows = json.loads(capsys.readouterr().out)
@@ -68,7 +68,7 @@ def test_ibev_sim_lists_the_vehicles(capsys):
 def test_ibev_sim_runs_a_family_member_by_name():
     """IMK-2 on paper_fit runs the lead-acid member: its report names that vehicle's
     parameters (the 25.6 kg drive covers more distance in 15 s than the 700 kg car)."""
-    from ibev_energy.runner import Scenario, run_scenario
+    from ibev_energy.offline.runner import Scenario, run_scenario
 
     reps = {}
     for fam in catalogue.VEHICLE_FAMILIES:

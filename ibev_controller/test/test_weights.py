@@ -76,7 +76,7 @@ def _flat_run(model, tmp_path, cycle="flat"):
     """The paper's law on the true state. The drive's power limit is lifted (1 GW): the rated
     12.45 kW need 15.5 s for 0-60 km/h at full command (ibev_plant/MODELS.md), so the
     15 s goal these weights were chosen for is a property of the current-limited drive."""
-    runner = pytest.importorskip("ibev_energy.runner")
+    runner = pytest.importorskip("ibev_energy.offline.runner")
     path = tmp_path / f"{model}.csv"
     res = runner.run_scenario(runner.Scenario(model=model, cycle=cycle, estimator="none",
                                               controller="lqi",

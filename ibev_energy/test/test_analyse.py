@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 from sensor_msgs.msg import JointState
 
-from ibev_energy import analyse
-from ibev_energy.monitor_core import (BurstThrottle, Decimator, MonitorConfig, Rejected,
-                                      RunMonitor, decode)
-from ibev_energy.monitor_synth import SynthSpec, synthetic_run, write_synthetic_bag
+from ibev_energy.monitor import analyse
+from ibev_energy.monitor.monitor_core import (BurstThrottle, Decimator, MonitorConfig, Rejected,
+                                              RunMonitor, decode)
+from ibev_energy.monitor.monitor_synth import SynthSpec, synthetic_run, write_synthetic_bag
 from ibev_msgs_py import contract, convert
 
 
@@ -305,7 +305,7 @@ def test_foreign_vehicle_bag_without_metadata(tmp_path):
     plant/state or clock), epoch stamps, 50 Hz, no run_meta; serialized with rosbags."""
     from rosbags.rosbag2 import StoragePlugin, Writer
 
-    from ibev_energy import bag as bagio
+    from ibev_energy.monitor import bag as bagio
 
     ts = bagio.typestore()
     T = ts.types

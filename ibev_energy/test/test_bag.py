@@ -8,9 +8,9 @@ from mcap.reader import make_reader
 from rclpy.serialization import serialize_message
 from rosbags.rosbag2 import Reader
 
-from ibev_energy import bag as bagio
-from ibev_energy.analyse import analyse_bag
-from ibev_energy.monitor_synth import SynthSpec, synthetic_run, write_synthetic_bag
+from ibev_energy.monitor import bag as bagio
+from ibev_energy.monitor.analyse import analyse_bag
+from ibev_energy.monitor.monitor_synth import SynthSpec, synthetic_run, write_synthetic_bag
 from ibev_msgs_py import contract, convert
 
 

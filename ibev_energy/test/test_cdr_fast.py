@@ -1,12 +1,12 @@
 """The monitor's fast per-message path against the reference path it replaces.
 
-* :mod:`ibev_energy.cdr_fast` parses rclpy-serialized contract messages field for field
+* :mod:`ibev_energy.monitor.cdr_fast` parses rclpy-serialized contract messages field for field
   as the rosbags typestore does, and its one-pass decode returns exactly what
   ``monitor_core.decode`` (``validate.decode``, strict=False) returns on the rosbags
   object, or declines, and it declines exactly the messages the reference rejects;
 * bytes it cannot parse exactly (big-endian, truncated, long tails, bad strings) are
   declined;
-* :class:`ibev_energy.bag.BagRecorder` with direct chunk appends writes the same files, byte
+* :class:`ibev_energy.monitor.bag.BagRecorder` with direct chunk appends writes the same files, byte
   for byte, as through rosbags' ``Writer.write``;
 * :meth:`RunMonitor.feed_decoded` gives the same report as :meth:`RunMonitor.feed`.
 
@@ -28,10 +28,10 @@ from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import BatteryState, JointState
 from std_msgs.msg import Header
 
-from ibev_energy import bag as bagio
-from ibev_energy import cdr_fast
-from ibev_energy.monitor_core import MonitorConfig, Rejected, RunMonitor, decode
-from ibev_energy.monitor_synth import SynthSpec, synthetic_run
+from ibev_energy.monitor import bag as bagio
+from ibev_energy.monitor import cdr_fast
+from ibev_energy.monitor.monitor_core import MonitorConfig, Rejected, RunMonitor, decode
+from ibev_energy.monitor.monitor_synth import SynthSpec, synthetic_run
 from ibev_msgs_py import cdr, contract, convert
 
 NAMES = ["motor", "wheel", "final_drive", "E4_J", "J4", "soc_frac", "", "ω_m_radps", "電流_a",

@@ -8,7 +8,7 @@ import sys
 import numpy as np
 import pytest
 
-from ibev_energy import drive_quality as dq
+from ibev_energy.metrics import drive_quality as dq
 
 DT_S = 0.01
 KMH = 1.0 / 3.6  # m/s per km/h
@@ -339,7 +339,7 @@ def test_state_does_not_grow_and_stays_right_over_many_ring_wraps():
     def ref(t_s):
         return (30.0 + 20.0 * np.sin(2 * np.pi * t_s / 10.0)) * KMH
 
-    from ibev_energy import dq_kernels as K
+    from ibev_energy.metrics import dq_kernels as K
 
     w = int(round(dq.BAND_WINDOW_S / DT_S))
     peaks = {}
@@ -389,7 +389,7 @@ def test_empty_run_reports_nan_not_an_error():
 
 # ------------------------------------------------------------------ road load, WLTC class
 def test_module_does_not_import_the_plant():
-    code = "import sys, ibev_energy.drive_quality; print('ibev_plant' in sys.modules)"
+    code = "import sys, ibev_energy.metrics.drive_quality; print('ibev_plant' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          check=True, timeout=60)
     assert out.stdout.strip() == "False"

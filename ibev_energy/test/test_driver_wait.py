@@ -1,7 +1,7 @@
-"""``python -m ibev_energy.driver_wait``: the wait for a driver's publishers, on a fake
+"""``python -m ibev_energy.monitor.driver_wait``: the wait for a driver's publishers, on a fake
 graph (no ROS)."""
 
-from ibev_energy import driver_wait as dw
+from ibev_energy.monitor import driver_wait as dw
 
 
 def test_the_driver_topics_are_the_contract_rows_of_the_driver():

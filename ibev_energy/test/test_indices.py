@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from ibev_energy import indices as ix
+from ibev_energy.metrics import indices as ix
 
 
 @pytest.mark.parametrize("v_v,r_ohm,t_s,dt_s", [(72.0, 0.5, 10.0, 0.01), (24.0, 2.0, 3.0, 0.001)])

@@ -20,9 +20,10 @@ os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
 import rclpy  # noqa: E402
 from rclpy.serialization import serialize_message  # noqa: E402
 
-from ibev_energy import bag as bagio  # noqa: E402
-from ibev_energy.monitor_node import EnergyMonitor, MonitorNodeParams, _msg_class  # noqa: E402
-from ibev_energy.monitor_synth import SynthSpec, step_messages  # noqa: E402
+from ibev_energy.monitor import bag as bagio  # noqa: E402
+from ibev_energy.monitor.monitor_node import (  # noqa: E402
+    EnergyMonitor, MonitorNodeParams, _msg_class)
+from ibev_energy.monitor.monitor_synth import SynthSpec, step_messages  # noqa: E402
 from ibev_msgs_py import contract, convert, procs  # noqa: E402
 from ibev_msgs_py.ros import topic_qos  # noqa: E402
 

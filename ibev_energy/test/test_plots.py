@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from ibev_energy.plots import COLUMNS, PANELS, plot_fig7
+from ibev_energy.monitor.plots import COLUMNS, PANELS, plot_fig7
 
 
 def fake_run(rng, n=300, scale=1.0):
@@ -56,7 +56,7 @@ def test_columns_cover_the_six_panels():
 
 
 def test_band_is_the_reference_window_extremes_plus_minus_2_kmh():
-    from ibev_energy.plots import band_kmh
+    from ibev_energy.monitor.plots import band_kmh
 
     t = np.arange(101) * 0.1  # 0 .. 10 s
     ref = np.where(t >= 5.0 - 1e-9, 50.0, 0.0)  # a step at 5 s
@@ -71,7 +71,7 @@ def test_band_is_the_reference_window_extremes_plus_minus_2_kmh():
 
 
 def test_limit_spans_cover_the_samples_at_the_limit():
-    from ibev_energy.plots import limit_spans
+    from ibev_energy.monitor.plots import limit_spans
 
     t = np.arange(7, dtype=float)
     assert limit_spans(t, [0, 0, 1, 1, 0, 1, -1]) == [(2.0, 4.0), (5.0, 6.0)]

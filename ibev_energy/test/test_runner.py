@@ -6,10 +6,10 @@ import math
 import numpy as np
 import pytest
 
-from ibev_energy import fastloop
-from ibev_energy.runner import (MODELS, REPORT_KEYS, Scenario,
-                                build, run_scenario)
-from ibev_energy.trace import Progress, TraceWriter, read_trace
+from ibev_energy.offline import fastloop
+from ibev_energy.offline.runner import (MODELS, REPORT_KEYS, Scenario,
+                                        build, run_scenario)
+from ibev_energy.offline.trace import Progress, TraceWriter, read_trace
 from ibev_msgs_py import provenance
 
 NUMERIC = [k for k in REPORT_KEYS if k not in ("model", "design_model", "plant", "cycle",
@@ -138,7 +138,7 @@ def test_energy_report_is_the_plant_bookkeeping_in_wh():
 def test_sampled_battery_power_integrates_to_e4(tmp_path):
     # The plant books E4 inside its RK4 step; integrating the 100 Hz samples of V_b i_b
     # with the trapezoid rule (indices module) must land close to it.
-    from ibev_energy import indices as ix
+    from ibev_energy.metrics import indices as ix
     path = tmp_path / "t.csv"
     res = run_scenario(Scenario(model="IMK-1", cycle="flat", estimator="none"),
                        trace_path=path, engine="fast")
@@ -189,7 +189,7 @@ def test_trace_writer_checks_widths(tmp_path):
 def test_engines_agree_on_the_commanded_duty_readings(kind):
     """The paper's pair read without the applied duty (the filter predicting with the
     command, the law not told what was applied): both engines follow the objects' flags."""
-    from ibev_energy.reference_engine import reference_loop
+    from ibev_energy.offline.reference_engine import reference_loop
 
     def setup():
         s = build(Scenario(model="IMK-1", cycle="flat", estimator="kalman", controller=kind,

@@ -9,9 +9,9 @@ import pytest
 
 from ibev_msgs_py import procs
 
-from ibev_energy import sim_cli
-from ibev_energy.runner import REPORT_KEYS
-from ibev_energy.sweep import dumps_report, json_safe
+from ibev_energy.offline import sim_cli
+from ibev_energy.offline.runner import REPORT_KEYS
+from ibev_energy.offline.sweep import dumps_report, json_safe
 
 ISSUE_FIELDS = ("model", "design_model", "plant", "cycle", "estimator", "controller",
                 "duration_s", "distance_km", "J1", "J2", "J3", "J4", "E1_V2s", "E2_Wh",
@@ -89,7 +89,7 @@ def test_flat_imk1_reaches_60_kmh(capsys, tmp_path):
     trace = tmp_path / "flat60_trace.csv"
     rep = _run_json(capsys, ["--model", "IMK-1", "--cycle", str(csv_path), "--json", "--quiet",
                              "--trace", str(trace)])
-    from ibev_energy.trace import read_trace
+    from ibev_energy.offline.trace import read_trace
     tr = read_trace(trace)
     assert len(tr["t_s"]) == rep["steps"] == 6000
     last_s = tr["speed_mps"][-500:] * 3.6  # the last 5 s
@@ -102,7 +102,7 @@ def test_flat_imk1_accelerates_without_dips(capsys, tmp_path):
     trace = tmp_path / "flat60_trace.csv"
     _run_json(capsys, ["--model", "IMK-1", "--cycle", str(csv_path), "--json", "--quiet",
                        "--trace", str(trace)])
-    from ibev_energy.trace import read_trace
+    from ibev_energy.offline.trace import read_trace
     tr = read_trace(trace)
     assert np.all(np.diff(tr["speed_mps"][:1400]) >= -1e-9)  # accelerates without dips
 
@@ -135,7 +135,7 @@ def test_sweep_writes_jsonl_and_csv(tmp_path, capsys):
 
 
 def test_entry_point_help():
-    res = procs.run([sys.executable, "-m", "ibev_energy.sim_cli", "--help"], 600.0)
+    res = procs.run([sys.executable, "-m", "ibev_energy.offline.sim_cli", "--help"], 600.0)
     assert res.returncode == 0, res.describe()
     assert "--design-model" in res.stdout and "--sweep" in res.stdout
 
@@ -144,7 +144,7 @@ def test_without_numba_the_reference_engine_runs_and_agrees(capsys):
     import os
     env = dict(os.environ, IBEV_NO_NUMBA="1")
     argv = ["--model", "IMK-1", "--cycle", "flat", "--json", "--quiet"]
-    res = procs.run([sys.executable, "-m", "ibev_energy.sim_cli"] + argv, 600.0, env=env)
+    res = procs.run([sys.executable, "-m", "ibev_energy.offline.sim_cli"] + argv, 600.0, env=env)
     assert res.returncode == 0, res.describe()
     slow = json.loads(res.stdout)
     fast = _run_json(capsys, argv)

@@ -4,8 +4,8 @@ import math
 
 import pytest
 
-from ibev_energy.monitor_node import progress_fields
-from ibev_energy.summary import duration_text, main, summary_lines
+from ibev_energy.monitor.monitor_node import progress_fields
+from ibev_energy.monitor.summary import duration_text, main, summary_lines
 
 REP = {"model": "IMK-1", "design_model": "IMK-1", "plant": "IMK-1", "cycle": "nedc",
        "estimator": "kalman", "controller": "lqi", "noise": False, "duration_s": 1180.0,

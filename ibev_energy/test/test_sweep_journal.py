@@ -4,8 +4,8 @@ import json
 
 import pytest
 
-from ibev_energy import sweep
-from ibev_energy.runner import REPORT_KEYS, Scenario
+from ibev_energy.offline import sweep
+from ibev_energy.offline.runner import REPORT_KEYS, Scenario
 
 
 def _rec(key, e4=1.0):

@@ -6,10 +6,10 @@ import shutil
 import numpy as np
 import pytest
 
-from ibev_energy import overrides as ov
-from ibev_energy.runner import Scenario, scenario_fields, vehicle_params
-from ibev_energy.sweep import code_identity, run_key
-from ibev_energy.sweep_spec import SpecError, load_spec, spec_from_dict, unit_sample
+from ibev_energy.offline import overrides as ov
+from ibev_energy.offline.runner import Scenario, scenario_fields, vehicle_params
+from ibev_energy.offline.sweep import code_identity, run_key
+from ibev_energy.offline.sweep_spec import SpecError, load_spec, spec_from_dict, unit_sample
 from ibev_plant.params import DATA_DIR, default_params
 
 LIION = DATA_DIR / "molina_itb3_liion.yaml"

@@ -15,7 +15,7 @@ DT = 10_000_000  # 100 Hz
 
 # --------------------------------------------------------------------------- tables
 def test_the_energy_monitor_uses_the_one_table_vocabulary_and_decoder():
-    from ibev_energy import monitor_core
+    from ibev_energy.monitor import monitor_core
 
     assert monitor_core.LIMITS is validate.LIMITS  # one table, not a copy
     assert monitor_core.REJECT_REASONS is validate.REJECT_REASONS
