@@ -1,7 +1,7 @@
 """The control laws, once, as kernels on flat arrays (numba-compiled when available).
 
 :class:`ibev_controller.lqi.LqiController`, :class:`ibev_controller.pi.PiController` and the
-fused offline loop (``ibev_energy.fastloop``) all call these functions, so a ROS run, the
+fused offline loop (``ibev_energy.offline.fastloop``) all call these functions, so a ROS run, the
 reference engine and the fast engine compute the same command from the same numbers.
 
 Layout: a law's constants are a float64 vector indexed by :class:`Lqi` or :class:`Pi`, its

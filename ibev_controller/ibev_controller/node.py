@@ -169,7 +169,7 @@ def make_core(p: ControllerNodeParams, lin: LinearModel):
     name = p.model or lin.model or None
     design = design_lqi(lin, q_diag=parse_floats(p.q_diag),
                         r=None if math.isnan(p.r) else p.r, dt_s=dt_s, model=name)
-    if p.controller == "lqi_ff":  # as the runner builds it (ibev_energy.scenario)
+    if p.controller == "lqi_ff":  # as the runner builds it (ibev_energy.offline.scenario)
         from ibev_controller.lqi import make_lqi_ff
         return make_lqi_ff(design, lin, p.i_max_a, dt_s, standstill_mps=p.standstill_mps,
                            u_min=p.u_min, u_max=p.u_max,

@@ -1,6 +1,6 @@
 """The estimator equations, once, as kernels on flat arrays (numba-compiled when available).
 
-The estimator classes and the fused offline loop (``ibev_energy.fastloop``) both call these,
+The estimator classes and the fused offline loop (``ibev_energy.offline.fastloop``) both call these,
 so every engine propagates and corrects the estimate with the same arithmetic.
 
 * full order (stationary Kalman filter, 5th-order Luenberger): :func:`linear_predict`,

@@ -18,7 +18,7 @@ the command of the previous step is awaited:
 Kinds that predict with the applied duty (``catalogue.APPLIED_INPUT_ESTIMATORS``:
 ``kalman``, ``kalman_im``) do not subscribe to ``control/command`` at all; they read the
 drive's ``plant/motor`` sample (x = i_m, y = V_m, z = V_b) of the same step instead, exactly
-as the offline reference engine (``ibev_energy.reference_engine``); the update takes
+as the offline reference engine (``ibev_energy.offline.reference_engine``); the update takes
 ``(y_k, i_m,k)`` for a core that measures the current (``measures_current``: ``kalman_im``),
 ``y_k`` alone otherwise (``kalman``):
 

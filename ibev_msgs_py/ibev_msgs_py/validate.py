@@ -3,7 +3,7 @@
 Every subscriber callback of the profile, plant, estimator and controller nodes passes its
 message through this module before it touches any state: :func:`decode` checks the values
 (the energy monitor uses the same function, limits, reasons and :class:`BurstThrottle`,
-``ibev_energy.monitor_core``, so a message is good or bad alike for every subscriber), and :class:`InputGuard` checks the stamp against what this node has already
+``ibev_energy.monitor.monitor_core``, so a message is good or bad alike for every subscriber), and :class:`InputGuard` checks the stamp against what this node has already
 received and consumed, counts every rejection per topic and reason, and logs one warning
 per burst. A rejected message changes nothing in the node.
 
@@ -51,7 +51,7 @@ from ibev_msgs_py import contract, convert
 KNOWN_JOINTS = ("motor", "wheel", "final_drive")
 
 #: Plausibility bounds (absolute values unless a (lo, hi) pair): the one table of the
-#: project (``ibev_energy.monitor_core`` imports it). Assumed: about ten times what the reconstructed 72 V vehicle can reach (150 km/h,
+#: project (``ibev_energy.monitor.monitor_core`` imports it). Assumed: about ten times what the reconstructed 72 V vehicle can reach (150 km/h,
 #: 3000 rpm at 60 km/h, a few hundred amperes), so only corrupted values trip them.
 LIMITS: Dict[str, Tuple[float, float]] = {
     "speed_mps": (-150.0, 150.0),
@@ -145,7 +145,7 @@ def decode(topic: str, msg: Any, strict: bool = True) -> Tuple[int, Dict[str, fl
     """Check one contract message's values and return ``(stamp_ns, values)``.
 
     The one decoder of the project: the loop nodes call it as is, the energy monitor
-    (``ibev_energy.monitor_core.decode``, live and on a bag) with ``strict=False``. Stamps
+    (``ibev_energy.monitor.monitor_core.decode``, live and on a bag) with ``strict=False``. Stamps
     are *not* checked against the step grid or the node's history here: that is
     :meth:`InputGuard.step` (the monitor has its own step alignment).
 
