@@ -219,7 +219,10 @@ def test_only_the_monitor_writes_files():
                   ROOT / "ibev_plant/ibev_plant/node.py",
                   ROOT / "ibev_estimator/ibev_estimator/node.py",
                   ROOT / "ibev_controller/ibev_controller/node.py",
-                  ROOT / "ibev_msgs_py/ibev_msgs_py/ros/__init__.py"]
+                  ROOT / "ibev_plant/ibev_plant/flow_control.py",
+                  ROOT / "ibev_plant/ibev_plant/watchdog.py",
+                  *sorted((ROOT / "ibev_msgs_py/ibev_msgs_py/ros").glob("*.py"))]
+    assert len(node_files) >= 11  # the shared helper's modules are all read
     for path in node_files:
         hits = [line.strip() for line in path.read_text().splitlines()
                 if writes.search(line) and not line.strip().startswith("#")
