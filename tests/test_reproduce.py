@@ -410,7 +410,7 @@ def test_settling_time_of_a_first_order_response():
 def test_printed_claims_checked_against_the_printed_table_finds_swapped_labels():
     """Pure paper data: the li-ion vs lead-acid J2-J4 figures follow from the flexible vs
     rigid IMK rows of Table 2 and vice versa (ratio of sums over all three profiles)."""
-    from ibev_energy.paper.reproduce import section_claims
+    from ibev_energy.paper.claims import section_claims
 
     data = section_claims({}, ["flat", "nedc", "wltp"])["data"]
     for j in ("J2", "J3", "J4"):

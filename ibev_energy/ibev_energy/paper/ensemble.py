@@ -11,7 +11,7 @@ lead-acid pack's charge acceptance does not follow the lithium-ion pack's). Each
 the Table 2 runs the claims section uses (:func:`ibev_energy.paper.runs.plan`) as one sweep
 (:func:`ibev_energy.offline.sweep.run_sweep`: Dask, resumable, rows in grid order, parameters
 overridden by name through :mod:`ibev_energy.offline.overrides`), and
-:func:`ibev_energy.paper.reproduce.section_claims` gives each point's verdicts with the report's own
+:func:`ibev_energy.paper.claims.section_claims` gives each point's verdicts with the report's own
 significance rule.
 
 Per claim: the fraction of points where it holds (and holds at least in direction), with a
@@ -389,7 +389,7 @@ def claim_outcomes(claims: Mapping[str, Any]) -> Dict[str, Dict[str, Any]]:
     Claim ids: ``<comparison>/<index>`` for the four comparisons and five indices, and the
     two further printed percentages by name.
     """
-    from ibev_energy.paper.reproduce import CLAIM_SETS
+    from ibev_energy.paper.claims import CLAIM_SETS
 
     out: Dict[str, Dict[str, Any]] = {}
     for cname in CLAIM_SETS:
@@ -417,8 +417,9 @@ def _finite(v: Any) -> Optional[float]:
 def point_claims(results: Mapping[str, Any], profiles: Sequence[str],
                  floors: Optional[dict] = None) -> Dict[str, Dict[str, Any]]:
     """The claim outcomes of one vehicle from its runs (``t2/...``, and ``floor/...`` when
-    ``floors`` is None), by the report's own rules (:func:`reproduce.section_claims`)."""
-    from ibev_energy.paper.reproduce import numerical_floors, section_claims
+    ``floors`` is None), by the report's own rules (:func:`claims.section_claims`)."""
+    from ibev_energy.paper.claims import section_claims
+    from ibev_energy.paper.floors import numerical_floors
 
     floors = floors if floors is not None else numerical_floors(dict(results), profiles)
     return claim_outcomes(section_claims(dict(results), profiles, floors)["data"])
@@ -458,7 +459,7 @@ def spearman(x: Sequence[float], y: Sequence[float]) -> Tuple[float, float]:
 def claim_kinds(claim: str) -> Tuple[str, ...]:
     """Battery kinds of the plants a claim's runs use: only a parameter ranged on one of
     them can drive it (a lead-acid resistance does not reach a lithium-ion comparison)."""
-    from ibev_energy.paper.reproduce import CLAIM_SETS
+    from ibev_energy.paper.claims import CLAIM_SETS
 
     cname = claim.split("/", 1)[0]
     if cname in CLAIM_SETS:
@@ -614,7 +615,7 @@ def fig_drivers(stats: Mapping[str, Mapping[str, Any]], u: np.ndarray,
 
 # ------------------------------------------------------------------------------ section
 def _fmt(x: Any, sig: int = 3) -> str:
-    from ibev_energy.paper.reproduce import fmt
+    from ibev_energy.paper.report_text import fmt
     return fmt(x, sig)
 
 
@@ -626,7 +627,7 @@ def section_ensemble(config: EnsembleConfig, dims: Sequence[Dimension], u: np.nd
 
     Plain data in, so it can be tested on constructed outcomes without running anything.
     """
-    from ibev_energy.paper.reproduce import md_table
+    from ibev_energy.paper.report_text import md_table
 
     extra = dict(extra or {})
     stats = summarise(outcomes, u, dims)
@@ -752,7 +753,7 @@ def run_ensemble(config: EnsembleConfig, out_dir: str, fig_dir: str, rel: str = 
         The report's own runs of the family's nominal vehicle, keyed ``t2/...`` and
         ``floor/...`` (:class:`runs.JobResult`): reused instead of run again.
     """
-    from ibev_energy.paper.reproduce import numerical_floors
+    from ibev_energy.paper.floors import numerical_floors
     from ibev_energy.offline.sweep import code_identity
 
     t0 = time.perf_counter()
