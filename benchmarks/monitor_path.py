@@ -43,7 +43,7 @@ from pathlib import Path
 from typing import List, Tuple
 
 from ibev_energy.monitor import bag as bagio
-from ibev_energy.monitor.cdr_fast import FastDecoder
+from ibev_msgs_py.cdr_fast import FastDecoder
 from ibev_energy.monitor.monitor_core import MonitorConfig, RunMonitor
 from ibev_msgs_py import contract, convert
 

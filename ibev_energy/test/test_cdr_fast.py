@@ -1,6 +1,6 @@
 """The monitor's fast per-message path against the reference path it replaces.
 
-* :mod:`ibev_energy.monitor.cdr_fast` parses rclpy-serialized contract messages field for field
+* :mod:`ibev_msgs_py.cdr_fast` parses rclpy-serialized contract messages field for field
   as the rosbags typestore does, and its one-pass decode returns exactly what
   ``monitor_core.decode`` (``validate.decode``, strict=False) returns on the rosbags
   object, or declines, and it declines exactly the messages the reference rejects;
@@ -29,7 +29,7 @@ from sensor_msgs.msg import BatteryState, JointState
 from std_msgs.msg import Header
 
 from ibev_energy.monitor import bag as bagio
-from ibev_energy.monitor import cdr_fast
+from ibev_msgs_py import cdr_fast
 from ibev_energy.monitor.monitor_core import MonitorConfig, Rejected, RunMonitor, decode
 from ibev_energy.monitor.monitor_synth import SynthSpec, synthetic_run
 from ibev_msgs_py import cdr, contract, convert

@@ -10,7 +10,7 @@ this machine, against 0.5-4 us for reading the same bytes with ``struct`` here. 
   ``twist.linear.x`` ...; sequences as tuples), the values bit-exact. The loop nodes
   subscribe raw and use it (``ibev_msgs_py.ros.IbevNode.sub``).
 * :func:`parse` gives the plain field tuples; the energy monitor's one-pass decoder
-  (``ibev_energy.monitor.cdr_fast``) builds on them and on the helpers here.
+  (``ibev_msgs_py.cdr_fast``) builds on them and on the helpers here.
 
 Parsing is exact or declined (:class:`Decline`): encapsulation CDR_LE (``00 01``;
 big-endian is declined), XCDR1 alignment relative to the end of the 4-byte encapsulation

@@ -30,7 +30,7 @@ from typing import Any, Dict, Optional, Sequence, Tuple
 
 from ibev_energy.monitor import bag as bagio
 from ibev_msgs_py import provenance
-from ibev_energy.monitor.cdr_fast import FastDecoder
+from ibev_msgs_py.cdr_fast import FastDecoder
 from ibev_energy.monitor.monitor_core import MonitorConfig, RunMonitor
 from ibev_msgs_py import contract, convert, jsonio
 

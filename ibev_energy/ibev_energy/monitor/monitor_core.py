@@ -387,7 +387,7 @@ class RunMonitor:
     def feed_raw(self, topic: str, raw, msgtype: str, fast: Any = None,
                  log_time_ns: Optional[int] = None) -> Tuple[Optional[Rejected], Optional[int]]:
         """:meth:`feed` for serialized bytes (live and from a bag): through ``fast`` (an
-        :class:`ibev_energy.monitor.cdr_fast.FastDecoder`) where it gives a result, else decoded the
+        :class:`ibev_msgs_py.cdr_fast.FastDecoder`) where it gives a result, else decoded the
         reference way (rosbags, then :func:`decode` in :meth:`feed`).
 
         Returns
@@ -410,7 +410,7 @@ class RunMonitor:
                      log_time_ns: Optional[int] = None) -> Optional[Rejected]:
         """:meth:`feed` for a loop message already decoded: ``(stamp_ns, values)`` must be
         what :func:`decode` returns for it (the monitor node's one-pass decoder,
-        :class:`ibev_energy.monitor.cdr_fast.FastDecoder`, gives exactly that or declines).
+        :class:`ibev_msgs_py.cdr_fast.FastDecoder`, gives exactly that or declines).
 
         Raises
         ------

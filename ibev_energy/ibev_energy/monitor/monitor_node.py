@@ -5,7 +5,7 @@ Thin: parameters -> :class:`MonitorNodeParams`; every contract loop topic, plus
 the bag (:class:`ibev_energy.monitor.bag.BagRecorder`, rosbag2 v9, mcap, zstd chunks) and are
 decoded for the pure core (:class:`ibev_energy.monitor.monitor_core.RunMonitor`), the core
 ``ibev-analyse`` replays the bag through, so the bag alone reproduces the report. A loop
-message is decoded in one pass by :class:`ibev_energy.monitor.cdr_fast.FastDecoder`, which returns
+message is decoded in one pass by :class:`ibev_msgs_py.cdr_fast.FastDecoder`, which returns
 exactly what ``ibev-analyse``'s decoder (rosbags typestore + ``validate.decode``) gives, or
 declines; declined messages (every one that decoding rejects, big-endian or odd bytes)
 and ``reference/end`` go that reference way (all of them with ``fast_decode`` false).
@@ -64,7 +64,7 @@ from rclpy.serialization import serialize_message
 from std_msgs.msg import Header
 
 from ibev_energy.monitor import bag as bagio
-from ibev_energy.monitor.cdr_fast import FastDecoder
+from ibev_msgs_py.cdr_fast import FastDecoder
 from ibev_energy.monitor.monitor_core import BurstThrottle, MonitorConfig, RunMonitor
 from ibev_msgs_py import contract, convert, provenance
 from ibev_msgs_py.jsonio import write_json_atomic
@@ -159,7 +159,7 @@ class MonitorNodeParams:
                                   "ack_window_steps", lo=1,
                                   hi=contract.LOOP_QOS.depth - 1, read_only=True)
     fast_decode: bool = param(True, "decode the loop topics' CDR in one pass "
-                              "(ibev_energy.monitor.cdr_fast; same values and rejections); false: "
+                              "(ibev_msgs_py.cdr_fast; same values and rejections); false: "
                               "rosbags decoder + validate.decode for every message",
                               read_only=True)
     queue_depth: int = param(0, "history depth of each recorded subscription; 0: the "

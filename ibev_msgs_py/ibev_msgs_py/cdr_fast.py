@@ -39,7 +39,7 @@ import struct
 from typing import Any, Callable, Dict, Optional, Tuple
 
 from ibev_msgs_py import contract
-from ibev_msgs_py.cdr import (  # the byte-level rules, shared with the loop nodes
+from ibev_msgs_py.cdr import (  # the byte-level rules, shared with the loop nodes' reader
     MAX_TRAILING, _NS, _U32, _BATTERY_USUAL, _BATTERY_USUAL_SIZE, _BATTERY_USUAL_TAIL,
     _F64_1, _F64, _CACHED_COUNTS, Decline, _unpacker, _header,
     _names, _end, _js_end, _at8, _layout, _vector3,
