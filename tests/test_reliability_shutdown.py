@@ -11,6 +11,8 @@
 
 from __future__ import annotations
 
+import os
+import signal
 import sys
 import textwrap
 import time
@@ -98,7 +100,7 @@ def test_node_stopped_by_sigterm_mid_publish_exits_0(ros_env):
 
 
 READER = textwrap.dedent("""
-    import os, signal, sys
+    import signal, sys
     import rclpy
     from rclpy.node import Node
     from std_msgs.msg import Header
@@ -110,7 +112,7 @@ READER = textwrap.dedent("""
     while not all(s.get_publisher_count() >= 1 for s in subs):
         rclpy.spin_once(node, timeout_sec=0.05)
     print("matched", flush=True)
-    os.kill(os.getpid(), signal.SIGSTOP)  # alive but silent: no acknowledgement any more
+    signal.pause()  # the test stops it (SIGSTOP) once the writer has matched it as well
 """)
 
 
@@ -125,12 +127,18 @@ def test_flush_waits_once_for_a_reader_that_stopped_acknowledging(ctx, ros_env):
     reader = procs.Child([sys.executable, "-c", READER, *topics], env=ros_env(),
                          name="reader")
     try:
+        # both sides matched before the reader goes silent: discovery is two-way, and a
+        # reader stopped early can leave the writer without its announcement for good
         t_end = time.monotonic() + 300.0
         while not all(p.get_subscription_count() >= 1 for p in pubs) \
-                or "matched" not in reader.stdout or not _stopped(reader.pid):
+                or "matched" not in reader.stdout:
             assert time.monotonic() < t_end and reader.running(), \
-                "reader not matched and stopped\n" + reader.describe()
-            time.sleep(0.01)  # polling the reader's state, not waiting for an effect
+                "reader and writer not matched\n" + reader.describe()
+            time.sleep(0.01)  # polling the match counts, not waiting for an effect
+        os.kill(reader.pid, signal.SIGSTOP)  # alive but silent: no acknowledgement any more
+        while not _stopped(reader.pid):
+            assert time.monotonic() < t_end, "reader not stopped\n" + reader.describe()
+            time.sleep(0.01)
         for p in pubs:
             p.publish(Header())
         t0 = time.monotonic()
