@@ -503,8 +503,9 @@ def test_listen_to_a_live_driver(tmp_path, ros_env, ros_context, spin_until):
                        convert.command_to_msg(0, 0.5, 0.5, 0.0)))
         node.destroy_subscription(sub)
 
-        # 3 s: discovery alone took 1.0-1.1 s here at load 3 (first_message_after_s)
-        wrong = procs.run([str(exe), "--listen", "3", "--rate-hz", "50", "--json"], 120.0,
+        # 10 s: where the topics are is learnt from the graph, whose discovery took 1.0-1.1 s
+        # at load 3 (first_message_after_s) and more than 3 s at load 8 (a fresh-clone run)
+        wrong = procs.run([str(exe), "--listen", "10", "--rate-hz", "50", "--json"], 120.0,
                           env=ros_env(), log_dir=tmp_path / "root", name="check-root")
         assert wrong.returncode == 1, wrong.describe()
         rep = json.loads(wrong.stdout)
@@ -513,7 +514,7 @@ def test_listen_to_a_live_driver(tmp_path, ros_env, ros_context, spin_until):
                                                            dc.SUBSCRIBED_TOPICS}
             | {(dc.START_TOPIC, "start")})
         assert f"found as {NS}/plant/motor" in detail(rep, contract.MOTOR, "present")
-        assert 3.0 <= rep["listened_s"] < 30.0  # the listen time, not a wait for a driver
+        assert 10.0 <= rep["listened_s"] < 40.0  # the listen time, not a wait for a driver
         assert wrong.group_members() == []
 
         check = procs.run([str(exe), "--listen", "3", "--rate-hz", "50", "--namespace", NS,
