@@ -192,7 +192,7 @@ rm -f -- "$OUT/linear_model.json"
 plan_args=(--model "$MODEL" --cycle "$CYCLE" --estimator "$ESTIMATOR" --controller "$CONTROLLER"
            --rate-hz "$RATE_HZ" --time-mode "$TIME_MODE"
            --seed "$SEED" --linear-model "$OUT/linear_model.json"
-           --defaults "$ROOT/config/run_defaults.yaml" --out "$OUT")
+           --defaults "$ROOT/config/run_defaults.yaml" --plant "$PLANT_SRC" --out "$OUT")
 [ "$NOISE" = 1 ] && plan_args+=(--noise)
 if [ -n "$VEHICLE_FILE" ]; then
   # the vehicle as the plant's params_path, merged into the user's --params
@@ -231,11 +231,7 @@ if ! PLAN="$("$BIN/composed" plan "${plan_args[@]}" 2>"$plan_err")"; then
 fi
 cat "$plan_err" >> "$LOG"; rm -f -- "$plan_err"
 [ -n "$VEHICLE_FILE" ] && rm -f -- "$OUT/.vehicle-params.yaml"
-eval "$PLAN"   # NODES, N_STEPS, VEHICLE, DESIGN_MODEL, PLANT_MODEL, DURATION_S
-if [ "$PLANT_SRC" = external ]; then   # the driver takes the plant's place on the graph
-  NODES="$(awk -v n="$NODES" 'BEGIN{k = split(n, a, ","); s = ""
-    for (i = 1; i <= k; i++) if (a[i] != "plant") s = s (s == "" ? "" : ",") a[i]; print s}')"
-fi
+eval "$PLAN"   # NODES (without the plant when external), N_STEPS, VEHICLE, DESIGN_MODEL, ...
 [ -n "$VEHICLE" ] && say "vehicle parameters $VEHICLE (plant and design model)"
 say "design $DESIGN_MODEL on plant $PLANT_MODEL: $N_STEPS steps ($DURATION_S s simulated); nodes $NODES"
 
@@ -506,15 +502,6 @@ if [ "$INCOMPLETE" = 1 ]; then
   fi
 elif [ ! -f "$REPORT" ]; then
   say "error: the energy monitor wrote no $REPORT"; exit 1
-fi
-# per-node input rejection counters from run.log (ibev_msgs_py.inputs_report)
-if [ -f "$REPORT" ]; then
-  if "$BIN/python" -c 'import ibev_msgs_py.inputs_report' 2>/dev/null; then
-    "$BIN/python" -m ibev_msgs_py.inputs_report "$OUT" >>"$LOG" 2>&1 \
-      || say "warning: ibev_msgs_py.inputs_report $OUT failed (see $LOG)"
-  else
-    say "note: ibev_msgs_py.inputs_report is not installed; input rejection counters not merged"
-  fi
 fi
 if [ "$PLOTS" = 1 ] && [ "$PLOTS_DONE" = 0 ] && [ -d "$OUT/bag" ]; then
   if ! "$BIN/ibev-analyse" "$OUT/bag" --plots "$OUT/plots" >>"$LOG" 2>&1; then

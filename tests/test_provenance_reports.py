@@ -4,7 +4,6 @@ code version, the package versions and a hash of the resolved parameters."""
 import json
 
 import pytest
-import yaml
 
 from ibev_msgs_py import provenance
 
@@ -34,10 +33,8 @@ def planned(tmp_path_factory):
 
     def monitor_block(name, seed=0):
         out = base / name
-        composed.plan("IMK-1", str(base / "c.csv"), "kalman", 100.0, False, seed,
-                      base / "lin.json", out)
-        doc = yaml.safe_load((out / "params.yaml").read_text())
-        return doc["/**/energy_monitor"]["ros__parameters"]
+        return composed.plan("IMK-1", str(base / "c.csv"), "kalman", 100.0, False, seed,
+                             base / "lin.json", out).params["energy_monitor"]
 
     return monitor_block
 

@@ -42,7 +42,6 @@ from pathlib import Path
 from types import SimpleNamespace
 
 import pytest
-import yaml
 
 rclpy = pytest.importorskip("rclpy")
 
@@ -54,7 +53,7 @@ from sensor_msgs.msg import BatteryState, JointState  # noqa: E402
 from std_msgs.msg import Header  # noqa: E402
 
 from ibev_msgs_py import contract as C  # noqa: E402
-from ibev_msgs_py import convert, inputs_report, validate  # noqa: E402
+from ibev_msgs_py import convert, validate  # noqa: E402
 from ibev_msgs_py import procs  # noqa: E402
 from ibev_msgs_py.ros import (IbevNode, make_executor, matched_pubs,  # noqa: E402
                               matched_subs, print_input_summaries, spin_nodes)
@@ -438,45 +437,32 @@ def _with_injector(block, name):
 
 def run_loop(base: Path, mode: str):
     """One run of the loop: ``clean``, ``bad`` (with the monitor) or ``ahead`` (without)."""
-    from ibev_controller.node import ControllerNode, ControllerNodeParams
     from ibev_energy.monitor import composed
-    from ibev_energy.monitor.monitor_node import EnergyMonitor, MonitorNodeParams
-    from ibev_estimator.node import EstimatorNode, EstimatorNodeParams
-    from ibev_plant.node import PlantNode, PlantNodeParams
-    from ibev_profiles.node import ProfileNode, ProfileParams
 
     run_dir = base / mode
     run_dir.mkdir()
     monitor = mode != "ahead"
     # a pair that reads control/command (the paper's pair and the default read plant/motor):
     # every loop topic then has a node subscriber to inject into
-    facts = composed.plan("IMK-1", str(base / "uphill.csv"), "luenberger5", RATE_HZ, False, 0,
-                          base / "linear_model.json", run_dir,
-                          defaults=ROOT / "config" / "run_defaults.yaml", monitor=monitor,
-                          controller="pi")
-    doc = yaml.safe_load((run_dir / "params.yaml").read_text())
-    blocks = {key.split("/")[-1]: dict(v["ros__parameters"]) for key, v in doc.items()}
+    run = composed.plan("IMK-1", str(base / "uphill.csv"), "luenberger5", RATE_HZ, False, 0,
+                        base / "linear_model.json", run_dir,
+                        defaults=ROOT / "config" / "run_defaults.yaml", monitor=monitor,
+                        controller="pi")
+    blocks = {name: dict(block) for name, block in run.params.items()}
     if mode != "clean":
         for name, block in blocks.items():
             _with_injector(block, name)
     if monitor:
         # a window longer than the run: a copy of a step is a duplicate, never "finalised"
         blocks["energy_monitor"].update(window_steps=10**6, warn_quiet_s=3600.0)
-    classes = {"profile": (ProfileNode, ProfileParams), "plant": (PlantNode, PlantNodeParams),
-               "estimator": (EstimatorNode, EstimatorNodeParams),
-               "controller": (ControllerNode, ControllerNodeParams),
-               "energy_monitor": (EnergyMonitor, MonitorNodeParams)}
     ctx = rclpy.Context()
     domain, lock = procs.hold_ros_domain()
     rclpy.init(context=ctx, domain_id=domain)
     fake = [0.0]
     warnings = {}
     try:
-        nodes = {}
-        for name, block in blocks.items():
-            cls, pcls = classes[name]
-            node = cls(params=pcls(**block), context=ctx)
-            nodes[node.get_fully_qualified_name()] = node
+        nodes = {node.get_fully_qualified_name(): node for node in
+                 composed.build_nodes(run, overrides=blocks, context=ctx).values()}
         for fqn, node in nodes.items():
             lines = warnings.setdefault(fqn, [])
             if fqn == MONITOR:
@@ -488,7 +474,7 @@ def run_loop(base: Path, mode: str):
                                                                            inner(text))
                 node.inputs.now_s = lambda: fake[0]
         labels = tuple(json.loads((base / "linear_model.json").read_text())["state_names"])
-        injector = (Injector(mode, facts["N_STEPS"], labels, nodes, fake, context=ctx)
+        injector = (Injector(mode, run.n_steps, labels, nodes, fake, context=ctx)
                     if mode != "clean" else None)
         ex = make_executor("events", context=ctx)
         for node in list(nodes.values()) + ([injector] if injector else []):
@@ -497,7 +483,7 @@ def run_loop(base: Path, mode: str):
         buf = io.StringIO()
         print_input_summaries([nodes[n] for n in LOOP_NODES], buf)
         out = SimpleNamespace(
-            mode=mode, run_dir=run_dir, n_steps=facts["N_STEPS"], finished=finished,
+            mode=mode, run_dir=run_dir, n_steps=run.n_steps, finished=finished,
             failures={n: node.failure for n, node in nodes.items() if node.failure},
             injector_failure=injector.failure if injector else None,
             counts={n: nodes[n].inputs.counts() for n in LOOP_NODES},
@@ -631,24 +617,24 @@ def test_one_warning_per_burst(runs):
     assert all(not w for w in runs["clean"].warnings.values())
 
 
-def test_ibev_inputs_lines_merge_into_report_json(runs):
-    r = runs["bad"]
-    lines = r.summaries.splitlines()
-    assert len(lines) == 4 and all(ln.startswith("IBEV_INPUTS {") for ln in lines)
-    rejections, malformed = inputs_report.parse_log(r.summaries)
-    assert malformed == 0
-    assert rejections == {n: r.expected.get(n, {}) for n in LOOP_NODES}
-    # the run_cycle.sh step: node stdout lands in run.log; merge it into report.json
-    log = "[run_cycle] start\n" + r.summaries + "IBEV_INPUTS {truncated\n"
-    (r.run_dir / "run.log").write_text(log)
-    res = procs.run([sys.executable, "-m", "ibev_msgs_py.inputs_report", r.run_dir], 300.0)
-    assert res.returncode == 0, res.describe()
-    merged = json.loads((r.run_dir / "report.json").read_text())
-    assert merged["input_rejections"] == rejections
-    assert merged["input_rejections_total"] == sum(
-        sum(v.values()) for n in LOOP_NODES for v in r.expected.get(n, {}).values())
-    assert merged["input_rejections_malformed"] == 1
-    assert {k: merged[k] for k in r.report} == r.report  # nothing else changed
+def test_the_nodes_input_counts_reach_the_report_on_the_bus(runs):
+    """Every loop node's counters come on run/input_counts into report.json (and the bag,
+    which reproduces them: test_bag_holds_every_step_once_plus_the_rejected_injections)."""
+    for mode in ("clean", "bad"):
+        r = runs[mode]
+        rep = r.report
+        assert rep["input_rejections"] == {n: r.expected.get(n, {}) for n in LOOP_NODES}, mode
+        assert rep["input_rejections_total"] == sum(
+            sum(v.values()) for n in LOOP_NODES for v in r.expected.get(n, {}).values())
+        assert rep["input_counts_missing"] == [] and rep["input_rejections_malformed"] == 0
+        # the log line each node prints says the same
+        logged = {}
+        for line in r.summaries.splitlines():
+            assert line.startswith("IBEV_INPUTS {"), line
+            rec = json.loads(line[len("IBEV_INPUTS "):])
+            logged[rec["node"]] = rec["rejected"]
+        assert logged == rep["input_rejections"]
+    assert runs["bad"].report["input_rejections_total"] > 0
 
 
 @pytest.mark.parametrize("sig", ["SIGTERM", "SIGINT"])

@@ -1,7 +1,7 @@
 """Per-stamp buffers of the loop nodes stay bounded when one input stops (realtime).
 
 * ``InputGuard.bound`` (pure): keeps the steps within ``keep_steps`` of the newest, counts
-  what it drops per topic, logs once per burst, and the ``IBEV_INPUTS`` record carries
+  what it drops per topic, logs once per burst, and the node's input-counter record carries
   ``dropped``;
 * a realtime controller fed references only (its estimator stopped) for many steps keeps at
   most ``max_pending_steps + 1`` of them, counts the rest, and still answers the newest

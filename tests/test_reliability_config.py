@@ -166,46 +166,42 @@ def plan(tmp_path, linear_model, overrides=None, **kw):
 def test_plan_validates_every_node_before_start(tmp_path, linear_model, node, param, value,
                                                 fragment):
     import yaml
-    from ibev_energy.monitor.composed import ConfigError
+    from ibev_msgs_py.errors import ConfigError
     p = params_file(tmp_path / "p.yaml", yaml.safe_dump(
         {f"/**/{node}": {"ros__parameters": {param: value}}}))
     with pytest.raises(ConfigError, match=f"node {node}: ") as info:
         plan(tmp_path, linear_model, overrides=p)
     assert fragment in str(info.value)
-    assert not (tmp_path / "run" / "params.yaml").exists()
 
 
 def test_plan_merges_overrides_over_defaults_and_resolves_the_vehicle(tmp_path, linear_model,
                                                                      monkeypatch):
-    import yaml
     monkeypatch.chdir(ROOT)
     p = params_file(tmp_path / "p.yaml", "/**/controller:\n  ros__parameters:\n"
                     "    ready_timeout_s: 30\n/**/plant:\n  ros__parameters:\n"
                     "    params_path: config/molina_itb3_liion.yaml\n")
-    facts = plan(tmp_path, linear_model, overrides=p)
-    assert facts["N_STEPS"] == 1500
-    doc = yaml.safe_load((tmp_path / "run" / "params.yaml").read_text())
-    ctl = doc["/**/controller"]["ros__parameters"]
+    run = plan(tmp_path, linear_model, overrides=p)
+    assert run.n_steps == 1500
+    ctl = run.params["controller"]
     assert ctl["ready_timeout_s"] == 30.0 and isinstance(ctl["ready_timeout_s"], float)
     assert ctl["u_min"] == -1.0  # from config/run_defaults.yaml
-    plant = doc["/**/plant"]["ros__parameters"]
+    plant = run.params["plant"]
     assert Path(plant["params_path"]).is_absolute()
     assert Path(plant["params_path"]).resolve() == VEHICLE.resolve()
 
 
 @pytest.mark.parametrize("case", sorted(PARAMS_CASES))
 def test_params_file_errors_in_plan(tmp_path, linear_model, case):
-    from ibev_energy.monitor.composed import ConfigError
+    from ibev_msgs_py.errors import ConfigError
     text, fragments = PARAMS_CASES[case]
     with pytest.raises(ConfigError) as info:
         plan(tmp_path, linear_model, overrides=params_file(tmp_path / "p.yaml", text))
     for frag in fragments:
         assert frag in str(info.value)
-    assert not (tmp_path / "run" / "params.yaml").exists()
 
 
 def test_plan_malformed_vehicle_file_names_file_and_line(tmp_path, linear_model):
-    from ibev_energy.monitor.composed import ConfigError
+    from ibev_msgs_py.errors import ConfigError
     bad = vehicle_with(tmp_path, "gear:\n", "gear:\n  n_g: {value: [1.3,\n")
     p = params_file(tmp_path / "p.yaml",
                     f"/**/plant:\n  ros__parameters:\n    params_path: {bad}\n")

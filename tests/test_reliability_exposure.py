@@ -246,10 +246,11 @@ def test_security_doc_says_how_to_enable_sros2():
         assert item in text, item
 
 
-def test_params_file_cannot_move_the_run_directory(tmp_path):
+def test_params_file_cannot_move_the_run_directory(tmp_path, capsys):
     """``run_cycle.sh --params`` cannot set ``run_dir``: ``composed plan`` owns it."""
     import json
-    from ibev_energy.monitor.composed import ConfigError, plan
+    from ibev_energy.monitor.composed import plan
+    from ibev_msgs_py.errors import ConfigError
     from ibev_plant.linearize import linearize
     lin = tmp_path / "linear_model.json"
     lin.write_text(json.dumps(linearize("IMK-1").to_dict()))
@@ -258,4 +259,12 @@ def test_params_file_cannot_move_the_run_directory(tmp_path):
     with pytest.raises(ConfigError, match="energy_monitor.run_dir: set by run_cycle.sh"):
         plan("IMK-1", "flat", "kalman", 100.0, False, 0, lin, tmp_path / "run",
              overrides=p)
-    assert not (tmp_path / "run" / "params.yaml").exists()
+    # the command line: exit 2, one message, and no parameter file for any node to read
+    from ibev_energy.monitor.composed import _plan_main
+    assert _plan_main(["--linear-model", str(lin), "--params", str(p),
+                       "--out", str(tmp_path / "cli")]) == 2
+    assert "energy_monitor.run_dir: set by run_cycle.sh" in capsys.readouterr().err
+    assert not (tmp_path / "cli" / "params.yaml").exists()
+    assert _plan_main(["--linear-model", str(lin), "--out", str(tmp_path / "cli")]) == 0
+    assert "NODES=" in capsys.readouterr().out
+    assert (tmp_path / "cli" / "params.yaml").exists()  # the check above can fail

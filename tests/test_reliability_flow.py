@@ -38,7 +38,6 @@ import time
 from pathlib import Path
 
 import pytest
-import yaml
 
 rclpy = pytest.importorskip("rclpy")
 
@@ -46,6 +45,7 @@ from rclpy.task import Future  # noqa: E402
 
 from ibev_msgs_py import contract as C  # noqa: E402
 from ibev_msgs_py import procs  # noqa: E402
+from ibev_msgs_py.errors import ConfigError  # noqa: E402
 from ibev_msgs_py.ros import make_executor, spin_nodes  # noqa: E402
 
 pytestmark = pytest.mark.ros
@@ -110,28 +110,18 @@ class Run:
     """The loop on the main thread's executor, the slow monitor on its own thread."""
 
     def __init__(self, base: Path, name: str, flow: bool, monitor_params=None, **monitor_kw):
-        from ibev_controller.node import ControllerNode, ControllerNodeParams
         from ibev_energy.monitor import composed
         from ibev_energy.monitor.monitor_node import MonitorNodeParams
-        from ibev_estimator.node import EstimatorNode, EstimatorNodeParams
-        from ibev_plant.node import PlantNode, PlantNodeParams
-        from ibev_profiles.node import ProfileNode, ProfileParams
 
         self.run_dir = base / name
-        facts = composed.plan("IMK-1", str(base / "flow.csv"), "kalman", RATE_HZ, False, 0,
-                              base / "linear_model.json", self.run_dir,
-                              defaults=ROOT / "config" / "run_defaults.yaml")
-        self.n_steps = facts["N_STEPS"]
-        doc = yaml.safe_load((self.run_dir / "params.yaml").read_text())
-        blocks = {key.split("/")[-1]: dict(v["ros__parameters"]) for key, v in doc.items()}
-        assert blocks["plant"]["ack_window_steps"] == composed.ACK_WINDOW_STEPS == 50
-        blocks["plant"]["watchdog_timeout_s"] = WATCHDOG_S
+        run = composed.plan("IMK-1", str(base / "flow.csv"), "kalman", RATE_HZ, False, 0,
+                            base / "linear_model.json", self.run_dir,
+                            defaults=ROOT / "config" / "run_defaults.yaml")
+        self.n_steps = run.n_steps
+        assert run.params["plant"]["ack_window_steps"] == composed.ACK_WINDOW_STEPS == 50
+        plant = {"watchdog_timeout_s": WATCHDOG_S}
         if not flow:
-            blocks["plant"]["ack_window_steps"] = 0
-        blocks["energy_monitor"].update(monitor_params or {})
-        loop = {"profile": (ProfileNode, ProfileParams), "plant": (PlantNode, PlantNodeParams),
-                "estimator": (EstimatorNode, EstimatorNodeParams),
-                "controller": (ControllerNode, ControllerNodeParams)}
+            plant["ack_window_steps"] = 0
         self.ctx = rclpy.Context()
         self.loop_done = threading.Event()
         if monitor_kw.pop("after_loop", False):
@@ -139,10 +129,11 @@ class Run:
         domain, self.domain_lock = procs.hold_ros_domain()
         rclpy.init(context=self.ctx, domain_id=domain)
         self.monitor = slow_monitor_class()(
-            params=MonitorNodeParams(**blocks["energy_monitor"]), context=self.ctx,
-            **monitor_kw)
-        self.nodes = {n: cls(params=pcls(**blocks[n]), context=self.ctx)
-                      for n, (cls, pcls) in loop.items()}
+            params=MonitorNodeParams(**{**run.params["energy_monitor"],
+                                        **(monitor_params or {})}),
+            context=self.ctx, **monitor_kw)
+        self.nodes = composed.build_nodes(run, ["profile", "plant", "estimator", "controller"],
+                                          overrides={"plant": plant}, context=self.ctx)
         self.plant = self.nodes["plant"]
         self.monitor_destroyed = False
 
@@ -286,22 +277,20 @@ def test_plan_sets_the_window_only_with_the_monitor_in_sim_mode(base, tmp_path):
     from ibev_energy.monitor import composed
 
     def plant_block(out, **kw):
-        composed.plan("IMK-1", str(base / "flow.csv"), "kalman", RATE_HZ, False, 0,
-                      base / "linear_model.json", out, **kw)
-        doc = yaml.safe_load((out / "params.yaml").read_text())
-        return doc["/**/plant"]["ros__parameters"]
+        return composed.plan("IMK-1", str(base / "flow.csv"), "kalman", RATE_HZ, False, 0,
+                             base / "linear_model.json", out, **kw).params["plant"]
 
     assert plant_block(tmp_path / "a")["ack_window_steps"] == 50
     assert plant_block(tmp_path / "b", monitor=False)["ack_window_steps"] == 0
     assert plant_block(tmp_path / "c", time_mode="realtime")["ack_window_steps"] == 0
     bad = tmp_path / "bad.yaml"
     bad.write_text("/**/energy_monitor:\n  ros__parameters:\n    ack_period_steps: 60\n")
-    with pytest.raises(composed.ConfigError, match="ack_period_steps 60 exceeds the plant's "
+    with pytest.raises(ConfigError, match="ack_period_steps 60 exceeds the plant's "
                                                    "flow-control window ack_window_steps 50; "
                                                    "accepted: 1 to 50"):
         plant_block(tmp_path / "d", overrides=bad)
     bad.write_text("/**/plant:\n  ros__parameters:\n    ack_window_steps: 0\n")
-    with pytest.raises(composed.ConfigError, match="plant.ack_window_steps: set by "
+    with pytest.raises(ConfigError, match="plant.ack_window_steps: set by "
                                                    "run_cycle.sh"):
         plant_block(tmp_path / "e", overrides=bad)
 
@@ -317,11 +306,11 @@ def test_monitor_history_depth_by_mode(tmp_path, mode, depth, expected):
         mon = EnergyMonitor(params=MonitorNodeParams(run_dir=str(tmp_path), time_mode=mode,
                                                      queue_depth=depth), context=ctx)
         depths = {s.topic_name: s.qos_profile.depth for s in mon.subs}
-        latched = ("/" + C.PROFILE_END, "/" + C.PLANT_START)
+        latched = ("/" + C.PROFILE_END, "/" + C.PLANT_START, "/" + C.INPUT_COUNTS)
         assert {t: d for t, d in depths.items() if t not in latched} == \
             {"/" + t.name: expected for t in C.loop_topics()}
-        # the latched end and start keep the contract's QoS
-        assert [depths[t] for t in latched] == [1, 1]
+        # the latched end, start and input counters keep the contract's QoS
+        assert [depths[t] for t in latched] == [1, 1, C.RECORDS_QOS.depth]
         assert (mon.pub_ack is not None) == (mode == "sim")  # acks only in sim mode
         mon.destroy_node()
     finally:

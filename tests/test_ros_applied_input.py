@@ -287,15 +287,11 @@ def linear_model(tmp_path_factory):
 def test_plan_counts_the_motor_subscribers_and_sets_k_c(tmp_path, linear_model, estimator,
                                                         controller, motor, command, est_kc,
                                                         ctl_kc):
-    import yaml
-
     from ibev_energy.monitor import composed
     from ibev_plant.node import parse_expect
     from ibev_plant.params import default_params
-    composed.plan("IMK-1", "flat", estimator, 100.0, False, 0, linear_model, tmp_path / "run",
-                  controller=controller)
-    doc = yaml.safe_load((tmp_path / "run" / "params.yaml").read_text())
-    blocks = {k.split("/")[-1]: v["ros__parameters"] for k, v in doc.items()}
+    blocks = composed.plan("IMK-1", "flat", estimator, 100.0, False, 0, linear_model,
+                           tmp_path / "run", controller=controller).params
     expect = parse_expect(blocks["plant"]["expect"])
     assert expect[contract.MOTOR] == motor
     assert blocks["controller"]["expected_subscribers"] == command

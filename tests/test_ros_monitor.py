@@ -80,6 +80,10 @@ class Harness:
                 self.wait(lambda: self.mon.core.end_k is not None, "reference/end")
             elif topic == contract.PLANT_START:
                 continue  # no count moves (sim: the origin is 0 already); latched anyway
+            elif topic == contract.INPUT_COUNTS:
+                node = msg.status[0].name
+                self.wait(lambda: node in self.mon.core.input_records or self.mon.done.done(),
+                          topic)
             else:
                 self.wait(lambda: self.received() >= want or self.mon.done.done(), topic)
 
@@ -165,6 +169,48 @@ def test_the_last_estimate_after_the_final_books_is_awaited(tmp_path, ros_domain
     else:
         assert rep["missing_by_topic"] == {contract.ESTIMATE: 1} and rep["lossless"] is False
         assert waited_s >= END_GRACE_S
+
+
+@pytest.mark.parametrize("late", ["before_the_end", "after_the_end", "never"])
+def test_the_nodes_input_counts_are_awaited_and_recorded(tmp_path, ros_domain, late):
+    """The end of a run waits (bounded by END_GRACE_S) for the input counters of every node
+    in ``input_nodes``; they go into the report and the bag, and a node whose record never
+    came is named."""
+    from ibev_energy.monitor.monitor_node import END_GRACE_S
+    spec = SynthSpec(n_steps=60)
+    plant = convert.input_counts_to_msg({"node": "/plant", "rejected_total": 1,
+                                         "rejected": {contract.COMMAND: {"nonfinite": 1}}})
+    ctl = convert.input_counts_to_msg({"node": "/controller", "rejected": {},
+                                       "rejected_total": 0, "dropped": {contract.ESTIMATE: 2}})
+    msgs = [(contract.INPUT_COUNTS, plant)] + list(all_messages(spec))
+    h = Harness(ros_domain, tmp_path, input_nodes="plant, controller")
+    try:
+        if late == "before_the_end":
+            msgs.insert(1, (contract.INPUT_COUNTS, ctl))
+        h.play(msgs)
+        t0 = time.monotonic()
+        if late == "after_the_end":
+            assert not h.mon.done.done()  # every step is in, the controller's record is not
+            h.play([(contract.INPUT_COUNTS, ctl)])
+        h.wait(lambda: h.mon.done.done(), "monitor done")
+        waited_s = time.monotonic() - t0
+    finally:
+        h.close()
+    rep = json.loads((tmp_path / "report.json").read_text())
+    assert rep["complete"] is True and rep["missing_steps"] == 0
+    assert rep["input_rejections_total"] == 1 and rep["input_rejections_malformed"] == 0
+    if late == "never":
+        assert rep["input_rejections"] == {"/plant": {contract.COMMAND: {"nonfinite": 1}}}
+        assert rep["input_counts_missing"] == ["/controller"] and rep["input_dropped"] == {}
+        assert waited_s >= END_GRACE_S
+    else:
+        assert rep["input_rejections"] == {"/controller": {},
+                                           "/plant": {contract.COMMAND: {"nonfinite": 1}}}
+        assert rep["input_counts_missing"] == []
+        assert rep["input_dropped"] == {"/controller": {contract.ESTIMATE: 2}}
+    # the bag carries the records: ibev-analyse gives the same fields
+    again = json.loads(analyse.dumps(analyse.analyse_bag(tmp_path / "bag")[0]))
+    assert comparable(again) == rep
 
 
 def test_bad_messages_counted_live_and_in_bag(tmp_path, ros_domain):

@@ -147,11 +147,11 @@ def test_run_cycle_bag_counts_and_analyse_reproduces_report(tmp_path, mode, offl
     again = json.loads(res.stdout)
     again.pop("bag_reader")
     again.pop("bag_truncated")
-    # run_cycle.sh merges the other nodes' input counters (from their IBEV_INPUTS lines in
-    # run.log) into report.json; they are not on the bus, so the bag cannot carry them
-    merged = {k: rep.pop(k) for k in [k for k in rep if k.startswith("input_")]}
-    assert merged["input_rejections_total"] == 0 and merged["input_rejections"]
-    assert merged["input_dropped_total"] == 0
+    # the other nodes' input counters come on run/input_counts: the bag carries them too
+    assert rep["input_rejections_total"] == 0 and rep["input_dropped_total"] == 0
+    assert sorted(rep["input_rejections"]) == ["/controller", "/estimator", "/plant",
+                                               "/profile"]
+    assert rep["input_counts_missing"] == []
     assert again == rep
 
     # the ROS run equals the offline reference engine: every step's command and estimate

@@ -12,13 +12,13 @@ stamped t_k (x = u_c, y = unsaturated command, z = integrator). Inputs are buffe
 because DDS does not order messages across topics; a stamp older than the last answered one
 is dropped (it can only happen in realtime). The buffers are bounded: a state or reference
 more than ``max_pending_steps`` behind the newest of its topic is dropped and counted
-(``dropped`` in the ``IBEV_INPUTS`` line), so a realtime controller whose estimator stopped
-does not grow with the run (in sim the lock-step keeps at most one step pending anyway).
+(``dropped`` in its ``run/input_counts`` record), so a realtime controller whose estimator
+stopped does not grow with the run (in sim the lock-step keeps at most one step pending anyway).
 
 Input validation (:mod:`ibev_msgs_py.validate`): a state or reference with NaN, inf, huge
 values, wrong lengths or missing labels, or with a bad stamp (off the grid, stale,
 duplicated, out of order; in sim mode ahead of the next step) is rejected, counted per
-topic and reason (one ``IBEV_INPUTS`` line at exit) and logged once per burst; nothing is
+topic and reason (its ``run/input_counts`` record) and logged once per burst; nothing is
 commanded from it.
 
 The laws of ``catalogue.APPLIED_INPUT_CONTROLLERS`` (``lqi``, the paper's, and ``lqi_ff``,
@@ -30,7 +30,7 @@ same). It then subscribes to ``plant/motor`` and answers a step when it holds st
 reference *and* motor sample of that stamp. In
 ``realtime`` the wait for the motor sample is bounded: when a state, reference or motor
 sample of a later stamp arrives first, the step is answered with the newest older motor
-sample (NaN if none came yet), counted as ``stand_in`` in the ``IBEV_INPUTS`` line.
+sample (NaN if none came yet), counted as ``stand_in`` in its ``run/input_counts`` record.
 Parameters they need: ``k_c`` (the drive's voltage ratio); for ``lqi_ff`` also ``i_max_a``
 (the feedforward's current limit), both required there. ``lqi`` without ``k_c`` (NaN) reads
 no ``plant/motor`` (a driver that does not report it) and runs without the applied duty, on
@@ -415,7 +415,7 @@ class ControllerNode(IbevNode):
                     self.get_logger().warning(
                         f"no {contract.MOTOR} sample stamped {s} ns when a later input "
                         f"arrived: answered with the newest older applied duty ({u_a}); "
-                        f"further stand-ins are counted (IBEV_INPUTS stand_in)")
+                        f"further stand-ins are counted (input counters: stand_in)")
             else:
                 return  # wait for the motor sample of this stamp
             self._answer(s, u_a)

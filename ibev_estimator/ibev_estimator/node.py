@@ -29,8 +29,8 @@ as the offline reference engine (``ibev_energy.offline.reference_engine``); the 
 * ``realtime``: a joint sample of stamp t is computed as soon as the motor sample of stamp
   t is there too (whichever comes second). It waits for it at most until a joint or motor
   sample of a later stamp arrives; it is then computed with the newest motor sample older
-  than t (its applied duty and current stand in; counted as ``stand_in`` in the
-  ``IBEV_INPUTS`` line, one warning for the first), or dropped (counted) if no motor sample
+  than t (its applied duty and current stand in; counted as ``stand_in`` in its
+  ``run/input_counts`` record, one warning for the first), or dropped (counted) if no motor sample
   has come at all.
 
 ``k_c`` (the drive's voltage ratio, the vehicle's ``motor.k_c``) is a parameter: required
@@ -45,14 +45,14 @@ sample projected onto the design labels (what the offline runner does; simulatio
 Input validation (:mod:`ibev_msgs_py.validate`): a message with NaN, inf, huge values,
 wrong array lengths, unknown joints or missing labels, or with a bad stamp (off the grid,
 stale, duplicated, out of order; in sim mode ahead of what the lock-step can deliver) is
-rejected, counted per topic and reason (one ``IBEV_INPUTS`` line at exit) and logged once
+rejected, counted per topic and reason (its ``run/input_counts`` record) and logged once
 per burst; it changes nothing (no NaN reaches the filter). As the plant, an invalid
 command answers its step with the last valid one.
 
 Buffers: in sim the lock-step horizon keeps at most one sample and two commands pending; in
 realtime, samples that arrive before x0 (``x0_source: plant_state``, and no ``plant/state``
 on the bus) are kept for ``max_pending_steps`` behind the newest, older ones are dropped and
-counted (``dropped`` in the ``IBEV_INPUTS`` line).
+counted (``dropped`` in its ``run/input_counts`` record).
 """
 
 from __future__ import annotations
@@ -388,7 +388,7 @@ class EstimatorNode(IbevNode):
                     self.get_logger().warning(
                         f"no {contract.MOTOR} sample stamped {stamp} ns when a later sample "
                         f"arrived: computed with the newest older one (its applied duty and "
-                        f"current); further stand-ins are counted (IBEV_INPUTS stand_in)")
+                        f"current); further stand-ins are counted (input counters: stand_in)")
             else:
                 return  # wait for the motor sample of this stamp
             u_a, i_m = sample

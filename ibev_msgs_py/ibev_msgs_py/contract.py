@@ -47,6 +47,9 @@ class QosSpec:
 LOOP_QOS = QosSpec()
 #: Latched one-shot topics (end of cycle): late joiners still get it.
 LATCHED_QOS = QosSpec(durability="transient_local", depth=1)
+#: Latched records sent once by each of several nodes: a reader keeps one per writer (depth
+#: 1 would keep only the newest of records that arrive together).
+RECORDS_QOS = QosSpec(durability="transient_local", depth=10)
 #: Low-rate status topics.
 STATUS_QOS = QosSpec(depth=10)
 #: Flow-control acknowledgements: only the newest one matters (a newer one supersedes it).
@@ -82,6 +85,7 @@ COMMAND = "control/command"
 ENERGY_INDICES = "energy/indices"
 ENERGY_ACK = "energy/ack"
 PLANT_START = "plant/start"
+INPUT_COUNTS = "run/input_counts"
 
 TOPICS: Tuple[Topic, ...] = (
     Topic(CLOCK, "rosgraph_msgs/msg/Clock", "plant (sim mode)",
@@ -133,6 +137,13 @@ TOPICS: Tuple[Topic, ...] = (
           "one DiagnosticStatus 'energy' with key/value pairs J1..J4, E1_V2s, E2_Wh, E3_Wh, "
           "E4_Wh, missing_steps, duplicate_steps ... (values as repr(float))",
           "per key", "latest t_k integrated", qos=STATUS_QOS, in_loop=False),
+    Topic(INPUT_COUNTS, "diagnostic_msgs/msg/DiagnosticArray",
+          "profile, plant, estimator, controller (not a vehicle driver)",
+          "one DiagnosticStatus per message: name = the node's fully qualified name, one "
+          "key 'inputs_json' = its input counters as JSON ({node, rejected: {topic: {reason: "
+          "n}}, rejected_total, dropped: {topic: n}}); published once, when the node "
+          "finishes (or is stopped); recorded, and merged into report.json by the monitor",
+          "counts", "0 (not a step)", qos=RECORDS_QOS, in_loop=False),
     Topic(ENERGY_ACK, "std_msgs/msg/Header", "energy_monitor (sim mode)",
           "flow control of the lock-step: stamp = that of the newest plant/energy the monitor "
           "has taken (t_{k+1}: it has step k); published every ack_period_steps steps; the "

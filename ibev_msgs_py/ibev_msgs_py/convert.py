@@ -453,3 +453,17 @@ def indices_from_msg(msg: DiagnosticArray, name: str = "energy") -> Tuple[int, d
                     out[kv.key] = kv.value
             return time_to_ns(msg.header.stamp), out
     raise KeyError(f"no DiagnosticStatus named {name!r} in the message")
+
+
+def input_counts_to_msg(record: Mapping[str, object]) -> DiagnosticArray:
+    """``run/input_counts``: the node's input-counter record (``InputGuard.summary``) as
+    JSON under :data:`ibev_msgs_py.inputs_report.RECORD_KEY`; WARN if it rejected or
+    dropped anything."""
+    import json
+
+    from ibev_msgs_py.inputs_report import RECORD_KEY
+    bad = bool(record.get("rejected_total")) or bool(record.get("dropped"))
+    status = DiagnosticStatus(level=DiagnosticStatus.WARN if bad else DiagnosticStatus.OK,
+                              name=str(record["node"]), message="input counters")
+    status.values = [KeyValue(key=RECORD_KEY, value=json.dumps(record, sort_keys=True))]
+    return DiagnosticArray(header=header(0), status=[status])

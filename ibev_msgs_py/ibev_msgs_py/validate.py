@@ -571,7 +571,7 @@ class InputGuard:
         partner (a state for a reference, a command for a sample ...). When the partner
         stops coming (realtime: a dead estimator), the buffer would grow with the run;
         this keeps at most ``keep_steps + 1`` steps. Dropped entries are counted per topic
-        (:attr:`dropped`, the ``IBEV_INPUTS`` line) and logged once per burst.
+        (:attr:`dropped`, in the node's ``run/input_counts`` record) and logged once per burst.
 
         Stamps normally enter in increasing order (:meth:`step` rejects older ones), so
         this costs O(1) per call plus O(1) per dropped entry.
@@ -598,8 +598,8 @@ class InputGuard:
                 extra = f" (previous burst: {before} more not logged)" if before else ""
                 self.log(f"dropped {len(old)} buffered {topic} message(s) more than "
                          f"{keep_steps} steps older than stamp {int(newest_ns)} ns: what they "
-                         f"wait for did not come; counted (IBEV_INPUTS at exit), further drops "
-                         f"of this burst are counted, not logged{extra}")
+                         f"wait for did not come; counted (report.json input_dropped), "
+                         f"further drops of this burst are counted, not logged{extra}")
         return len(old)
 
     # ------------------------------------------------------------------ counting
@@ -611,8 +611,9 @@ class InputGuard:
         new = self.throttle.hit(self.now_s())
         if new and self.log is not None:
             extra = f" (previous burst: {before} more not logged)" if before else ""
-            self.log(f"rejected {topic}: {rej}; nothing changed; counted (IBEV_INPUTS at exit), "
-                     f"further rejections of this burst are counted, not logged{extra}")
+            self.log(f"rejected {topic}: {rej}; nothing changed; counted (report.json "
+                     f"input_rejections), further rejections of this burst are counted, not "
+                     f"logged{extra}")
         return new
 
     @property
@@ -624,7 +625,7 @@ class InputGuard:
         return {t: dict(sorted(r.items())) for t, r in sorted(self.rejected.items())}
 
     def summary(self, node: str) -> Dict[str, Any]:
-        """The ``IBEV_INPUTS`` record of ``node`` (see :mod:`ibev_msgs_py.inputs_report`);
+        """The input-counter record of ``node`` (see :mod:`ibev_msgs_py.inputs_report`);
         with ``dropped`` (``{topic: n}``, :meth:`bound`) when a buffer dropped anything."""
         out: Dict[str, Any] = {"node": node, "rejected": self.counts(),
                                "rejected_total": self.rejected_total}

@@ -1,5 +1,5 @@
 """Input validation of the loop nodes (pure, no ROS): values, stamps, counters, throttle,
-and the ``IBEV_INPUTS`` log merge."""
+and the input-counter records of ``run/input_counts``."""
 
 import io
 import json
@@ -259,87 +259,80 @@ def test_guard_parameters_are_checked():
 
 
 # --------------------------------------------------------------------------- inputs_report
-def _line(node, rejected):
+def _record(node, rejected, **extra):
     total = sum(sum(r.values()) for r in rejected.values())
-    return "IBEV_INPUTS " + json.dumps({"node": node, "rejected": rejected,
-                                        "rejected_total": total})
+    return json.dumps({"node": node, "rejected": rejected, "rejected_total": total, **extra})
 
 
-LOG = "\n".join([
-    "[run_cycle] model=IMK-1 cycle=flat",
-    "[WARN] [1.0] [plant]: rejected control/command: ...; counted (IBEV_INPUTS at exit)",
-    _line("/plant", {"control/command": {"nonfinite": 2, "duplicate": 1}}),
-    _line("/profile", {}),
-    "IBEV_INPUTS {not json",
-    'IBEV_INPUTS {"node": "/x", "rejected": {}, "rejected_total": 3}',  # does not add up
-    'IBEV_INPUTS {"node": "/x", "rejected": {"t": {"r": -1}}, "rejected_total": -1}',
-    'IBEV_INPUTS {"rejected": {}, "rejected_total": 0}',  # no node
-    "IBEV_INPUTS [1, 2]",
-    _line("/plant", {"reference/end": {"duplicate": 1}}),  # a second line of one node: summed
-    "   " + _line("/controller", {"estimator/state": {"stale": 4}}) + "   ",
+def _msg(*statuses):
+    """A duck-typed DiagnosticArray of ``(name, {key: value})`` statuses."""
+    from types import SimpleNamespace as NS
+    return NS(status=[NS(name=name, values=[NS(key=k, value=v) for k, v in kv.items()])
+                      for name, kv in statuses])
+
+
+KEY = "inputs_json"
+
+
+@pytest.mark.parametrize("text", [
+    "{not json", "[1, 2]", None,
+    '{"node": "/x", "rejected": {}, "rejected_total": 3}',  # does not add up
+    '{"node": "/x", "rejected": {"t": {"r": -1}}, "rejected_total": -1}',
+    '{"node": "/x", "rejected": {"t": {"r": true}}, "rejected_total": 1}',
+    '{"rejected": {}, "rejected_total": 0}',  # no node
+    '{"node": "/x", "rejected": {}, "rejected_total": 0, "dropped": {"t": -1}}',
+    '{"node": "/x", "rejected": {}, "rejected_total": 0, "stand_in": [1]}',
 ])
+def test_a_malformed_record_is_refused(text):
+    assert inputs_report.parse_record(text) is None
 
 
-def test_parse_log_merges_and_counts_malformed_lines():
-    rej, malformed = inputs_report.parse_log(LOG)
-    assert rej == {"/controller": {"estimator/state": {"stale": 4}},
-                   "/plant": {"control/command": {"duplicate": 1, "nonfinite": 2},
-                              "reference/end": {"duplicate": 1}},
-                   "/profile": {}}
-    assert list(rej) == ["/controller", "/plant", "/profile"]
-    assert malformed == 5
+def test_records_of_a_message_and_the_malformed_ones():
+    msg = _msg(("/plant", {KEY: _record("/plant", {"control/command": {"nonfinite": 2}})}),
+               ("/profile", {KEY: _record("/profile", {})}),
+               ("/x", {KEY: "{truncated"}),
+               ("/y", {"other": "1"}),  # no record key
+               ("/z", {KEY: _record("/not_z", {})}))  # the status is not the record's node
+    good, bad = inputs_report.records_from_msg(msg)
+    assert [r["node"] for r in good] == ["/plant", "/profile"]
+    assert good[0]["rejected"] == {"control/command": {"nonfinite": 2}}
+    assert good[0]["dropped"] == good[0]["stand_in"] == {} and bad == 3
 
 
-def test_node_summaries_round_trip_through_the_log():
-    from ibev_msgs_py.ros import INPUTS_PREFIX
-    assert INPUTS_PREFIX == inputs_report.PREFIX
+def test_report_fields_sum_the_nodes_and_name_the_missing_ones():
+    recs = {r["node"]: r for r in (
+        inputs_report.parse_record(_record("/plant", {"control/command": {"duplicate": 1,
+                                                                          "nonfinite": 2}})),
+        inputs_report.parse_record(_record("/controller", {"estimator/state": {"stale": 4}},
+                                           dropped={"reference/speed": 3},
+                                           stand_in={"plant/motor": 5})),
+        inputs_report.parse_record(_record("/profile", {})))}
+    out = inputs_report.report_fields(recs, 2, expected=("/plant", "/estimator", "/profile",
+                                                         "/controller"))
+    assert out == {
+        "input_rejections": {"/controller": {"estimator/state": {"stale": 4}},
+                             "/plant": {"control/command": {"duplicate": 1, "nonfinite": 2}},
+                             "/profile": {}},
+        "input_rejections_total": 7, "input_rejections_malformed": 2,
+        "input_dropped": {"/controller": {"reference/speed": 3}}, "input_dropped_total": 3,
+        "input_stand_ins": {"/controller": {"plant/motor": 5}},
+        "input_counts_missing": ["/estimator"]}
+    assert "input_counts_missing" not in inputs_report.report_fields(recs, 0)
+
+
+def test_a_guard_summary_round_trips_through_the_message():
+    pytest.importorskip("rclpy")
+    from ibev_msgs_py.convert import input_counts_to_msg
     g = InputGuard(DT)
     g.reject(contract.CLOCK, Rejected("off_grid", "x"))
-    text = INPUTS_PREFIX + json.dumps(g.summary("/profile")) + "\n"
-    assert inputs_report.parse_log(text) == ({"/profile": {"clock": {"off_grid": 1}}}, 0)
-
-
-def test_main_merges_into_report_atomically(tmp_path, capsys):
-    report = {"model": "IMK-1", "E4_Wh": 1.25, "rejected": {}, "unavailable": {}}
-    (tmp_path / "report.json").write_text(json.dumps(report, indent=1) + "\n")
-    (tmp_path / "run.log").write_text(LOG)
-    assert inputs_report.main([str(tmp_path)]) == 0
-    out = json.loads((tmp_path / "report.json").read_text())
-    assert {k: out[k] for k in report} == report
-    assert out["input_rejections_total"] == 8
-    assert out["input_rejections"]["/plant"]["control/command"] == {"duplicate": 1,
-                                                                    "nonfinite": 2}
-    assert out["input_rejections_malformed"] == 5
-    assert "8 input rejection(s) from 3 node(s)" in capsys.readouterr().err
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["report.json", "run.log"]
-    # a second merge replaces the fields (idempotent)
-    assert inputs_report.main([str(tmp_path)]) == 0
-    assert json.loads((tmp_path / "report.json").read_text()) == out
-
-
-@pytest.mark.parametrize("report_text,log,match", [
-    (None, "x", "report.json does not exist"),
-    ("{broken", "x", "is not valid JSON"),
-    ("[1]", "x", "does not hold a JSON object"),
-    ('{"a": 1}', None, "run.log does not exist"),
-])
-def test_main_leaves_the_report_untouched_on_errors(tmp_path, capsys, report_text, log, match):
-    if report_text is not None:
-        (tmp_path / "report.json").write_text(report_text)
-    if log is not None:
-        (tmp_path / "run.log").write_text(log)
-    assert inputs_report.main([str(tmp_path)]) == 1
-    err = capsys.readouterr().err
-    assert match in err and "report left untouched" in err
-    if report_text is not None:
-        assert (tmp_path / "report.json").read_text() == report_text
-    assert not list(tmp_path.glob("*.tmp"))
-
-
-def test_main_usage():
-    assert inputs_report.main([]) == 2
-    assert inputs_report.main(["a", "b"]) == 2
-    assert inputs_report.main(["--help"]) == 0
+    msg = input_counts_to_msg(g.summary("/profile"))
+    assert msg.status[0].level == msg.status[0].WARN
+    good, bad = inputs_report.records_from_msg(msg)
+    assert bad == 0 and good == [{"node": "/profile", "rejected": {"clock": {"off_grid": 1}},
+                                  "rejected_total": 1, "dropped": {},
+                                  "stand_in": {}}]
+    clean = input_counts_to_msg(InputGuard(DT).summary("/plant"))
+    assert clean.status[0].level == clean.status[0].OK
 
 
 def test_print_input_summaries_one_line_per_node_with_a_guard():
@@ -366,10 +359,8 @@ def test_dropped_buffer_counts_reach_the_report():
     g = InputGuard(DT)
     buf = {contract.stamp_ns(k, DT): float(k) for k in range(600)}
     assert g.bound(contract.SPEED_REFERENCE, buf, contract.stamp_ns(599, DT), 40) == 559
-    line = inputs_report.PREFIX + json.dumps(g.summary("/controller")) + "\n"
-    bad = inputs_report.PREFIX + json.dumps(
-        {"node": "/estimator", "rejected": {}, "rejected_total": 0, "dropped": {"x": -1}}) + "\n"
-    rep = inputs_report.merge({"complete": True}, line + bad + line)
-    assert rep["input_dropped"] == {"/controller": {"reference/speed": 1118}}
-    assert rep["input_dropped_total"] == 1118 and rep["input_rejections_malformed"] == 1
-    assert inputs_report.merge({}, "")["input_dropped"] == {}
+    rec = inputs_report.parse_record(json.dumps(g.summary("/controller")))
+    rep = inputs_report.report_fields({"/controller": rec}, 0)
+    assert rep["input_dropped"] == {"/controller": {"reference/speed": 559}}
+    assert rep["input_dropped_total"] == 559
+    assert inputs_report.report_fields({}, 0)["input_dropped"] == {}

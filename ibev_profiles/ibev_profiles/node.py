@@ -26,7 +26,7 @@ Input validation (:mod:`ibev_msgs_py.validate`): a clock or sample with a bad va
 sample with NaN, inf, huge values, wrong array lengths or unknown joints) or a bad stamp
 (off the step grid, e.g. a plant at another ``rate_hz``; stale; duplicated; out of order;
 in sim mode ahead of the next step) is rejected, counted per topic and reason (one
-``IBEV_INPUTS`` line at exit) and logged once per burst; it answers nothing.
+record on ``run/input_counts`` at the end) and logged once per burst; it answers nothing.
 """
 
 from __future__ import annotations

@@ -86,7 +86,8 @@ def monitor_config_from_meta(meta: Dict[str, Any], rate_hz: Optional[float] = No
     return MonitorConfig(rate_hz=rate, origin_ns=origin_ns,
                          window_steps=int(window) if window else None,
                          scenario={k: meta[k] for k in SCENARIO_KEYS if k in meta},
-                         vehicle=vehicle or meta.get("vehicle_path") or None)
+                         vehicle=vehicle or meta.get("vehicle_path") or None,
+                         input_nodes=tuple(meta.get("input_nodes") or ()))
 
 
 def analyse_bag(path, rate_hz: Optional[float] = None, origin: Optional[str] = None,

@@ -107,9 +107,11 @@ def deserialize(raw, msgtype: str):
 
 def recorded_topics() -> Tuple[Tuple[str, str], ...]:
     """(relative name, type) of every topic the monitor records: the loop topics of the
-    contract, ``reference/end``, ``plant/start`` and ``energy/indices``."""
+    contract, ``reference/end``, ``plant/start``, ``run/input_counts`` and
+    ``energy/indices``."""
     names = [t.name for t in contract.loop_topics()] + [contract.PROFILE_END,
                                                         contract.PLANT_START,
+                                                        contract.INPUT_COUNTS,
                                                         contract.ENERGY_INDICES]
     return tuple((n, contract.topic(n).msg_type) for n in names)
 

@@ -2,19 +2,13 @@
 
 Two uses (the ``composed`` console script):
 
-``composed plan --model M --cycle C --estimator E --controller L --rate-hz R [--noise] [--seed N]
---linear-model FILE [--defaults FILE] [--params FILE] --out DIR``
-    Resolve a scenario exactly as the offline runner does (``ibev_energy.offline.runner``: design
-    model -> plant, battery chemistry, 60 km/h linearization) and write ``DIR/params.yaml``:
-    one ROS parameter block per node: ``--defaults`` (``config/run_defaults.yaml``), then
-    the user's overrides ``--params``, then the run's own values, including the
-    matched-subscriber counts each node waits for before step 0 (derived from
-    :func:`subscribes`, so they always fit the set of nodes that run). Every node's
-    parameters are validated *before any node starts* by building its parameter dataclass
-    (the same ``__post_init__`` the node runs), and the plant's vehicle parameter file
-    (``params_path``) is loaded and validated; errors name the file (and line), the node,
-    the parameter, the value and what is accepted, and the exit status is 2. Prints shell
-    assignments (``NODES=...``) for ``scripts/run_cycle.sh``.
+``composed plan --model M --cycle C ... [--plant sim|external] --linear-model FILE --out DIR``
+    :func:`plan`: resolve the scenario as the offline runner does and validate every node's
+    parameters (``--defaults``, then ``--params``, then the run's own values, each node's
+    dataclass) before any node starts; write ``DIR/params.yaml`` and print the shell
+    assignments (``NODES=...``) for ``scripts/run_cycle.sh``. Errors name the file (and
+    line), node, parameter, value and what is accepted; exit 2. In-process users (tests)
+    take the :class:`RunPlan` and :func:`build_nodes`.
 
 ``composed [--nodes profile,plant,estimator,controller,energy_monitor] --ros-args ...``
     Build those nodes in this process (parameters from the ``--params-file`` given to ROS)
@@ -30,14 +24,17 @@ import math
 import shlex
 import sys
 from pathlib import Path
-from typing import Dict, List, Optional, Sequence
+from typing import Dict, List, Mapping, Optional, Sequence, Tuple
 
 from ibev_msgs_py import catalogue, contract, provenance
+from ibev_msgs_py.errors import ConfigError
 
 NODE_ORDER = ("energy_monitor", "profile", "controller", "estimator", "plant")
 ESTIMATORS = catalogue.RUN_ESTIMATORS
 CONTROLLERS = catalogue.CONTROLLERS
 MODES = ("processes", "composed")
+#: Where the plant's topics come from: the simulated plant, or a vehicle driver.
+PLANT_SOURCES = ("sim", "external")
 #: The plant's flow-control window (``ack_window_steps``) in sim runs with the energy
 #: monitor: half the loop QoS depth, so a reader history never holds more than half full.
 ACK_WINDOW_STEPS = contract.LOOP_QOS.depth // 2
@@ -82,10 +79,6 @@ def nodes_for(estimator: str, monitor: bool = True) -> List[str]:
 def subscriber_count(topic: str, nodes: Sequence[str], estimator: str,
                      time_mode: str = "sim", controller: str = catalogue.DEFAULT_CONTROLLER) -> int:
     return sum(topic in subscribes(n, estimator, time_mode, controller) for n in nodes)
-
-
-class ConfigError(ValueError):
-    """A bad configuration item: the message names it and what would be accepted."""
 
 
 def _load_yaml(path: Path, what: str = "YAML file") -> Dict:
@@ -213,12 +206,87 @@ def _node_key(name: str) -> str:
     return f"/**/{name}"
 
 
+@dataclasses.dataclass(frozen=True)
+class RunPlan:
+    """A validated run: the nodes to start and every planned node's ROS parameters.
+
+    Attributes
+    ----------
+    nodes : tuple of str
+        The nodes to start, in :data:`NODE_ORDER` (without the plant when a vehicle driver
+        takes its place).
+    params : dict
+        ``{node: {parameter: value}}`` of every planned node (the plant's too when it is
+        external: the design model is linearized on its vehicle), each validated by the
+        node's parameter dataclass.
+    n_steps : int
+        Steps of the cycle.
+    vehicle : str
+        The plant's vehicle parameter file (empty: the plant model's default set).
+    design_model, plant_model : str
+        The models the scenario resolves to.
+    duration_s : float
+        Simulated time of the cycle (exact ns, one rounding).
+    """
+
+    nodes: Tuple[str, ...]
+    params: Mapping[str, Mapping[str, object]]
+    n_steps: int
+    vehicle: str
+    design_model: str
+    plant_model: str
+    duration_s: float
+
+    def facts(self) -> Dict[str, object]:
+        """The shell assignments ``scripts/run_cycle.sh`` evaluates."""
+        return {"NODES": ",".join(self.nodes), "N_STEPS": self.n_steps,
+                "VEHICLE": self.vehicle, "DESIGN_MODEL": self.design_model,
+                "PLANT_MODEL": self.plant_model, "DURATION_S": self.duration_s}
+
+    def yaml_doc(self) -> Dict[str, Dict]:
+        """The ROS parameter file: one ``/**/<node>`` block per planned node."""
+        return {_node_key(name): {"ros__parameters": dict(block)}
+                for name, block in self.params.items()}
+
+    def write(self, out: Path) -> Path:
+        """Write :meth:`yaml_doc` to ``out/params.yaml``; return its path."""
+        import yaml
+        path = Path(out) / "params.yaml"
+        path.write_text(yaml.safe_dump(self.yaml_doc(), sort_keys=False))
+        return path
+
+
+def build_nodes(run: RunPlan, names: Optional[Sequence[str]] = None,
+                overrides: Optional[Mapping[str, Mapping[str, object]]] = None,
+                **node_kwargs) -> Dict[str, object]:
+    """Construct the nodes of ``run`` (all of ``run.nodes``, or ``names``) from its parameters.
+
+    ``overrides`` ``{node: {parameter: value}}`` are applied over the plan's values (tests);
+    ``node_kwargs`` go to every node (``context``, ``namespace``). If one node cannot be
+    built, those built before it are destroyed and the error is raised.
+    """
+    classes = node_params_classes()
+    names = list(run.nodes if names is None else names)
+    ctors = dict(zip(names, factories(names)))
+    built: Dict[str, object] = {}
+    try:
+        for name in names:
+            block = {**run.params[name], **(overrides or {}).get(name, {})}
+            built[name] = ctors[name](params=classes[name](**block), **node_kwargs)
+    except BaseException:
+        for node in built.values():
+            node.destroy_node()
+        raise
+    return built
+
+
 def plan(model: str, cycle: str, estimator: str, rate_hz: float, noise: bool, seed: int,
          linear_model: Path, out: Path, defaults: Optional[Path] = None,
          time_mode: str = "sim", monitor: bool = True,
          overrides: Optional[Path] = None,
-         controller: str = catalogue.DEFAULT_CONTROLLER) -> Dict[str, object]:
-    """Validate a run's configuration, write ``out/params.yaml``, return the script's facts.
+         controller: str = catalogue.DEFAULT_CONTROLLER,
+         plant_source: str = "sim") -> RunPlan:
+    """Validate a run's configuration and return it as a :class:`RunPlan`.
 
     Parameters
     ----------
@@ -240,6 +308,10 @@ def plan(model: str, cycle: str, estimator: str, rate_hz: float, noise: bool, se
     overrides : Path, optional
         The user's node parameters (``run_cycle.sh --params``), same form, merged over
         ``defaults``; the values the planner derives from the options are not accepted.
+    plant_source : str
+        ``sim`` (the simulated plant) or ``external`` (a vehicle driver takes its place: the
+        plant's parameters are still planned, for the design model, but ``NODES`` and the
+        monitor's awaited input counters leave it out).
 
     Raises
     ------
@@ -263,6 +335,7 @@ def plan(model: str, cycle: str, estimator: str, rate_hz: float, noise: bool, se
         raise ValueError(f"estimator: {estimator!r} is not accepted; accepted: "
                          f"{', '.join(ESTIMATORS)}")
     catalogue.accepted("controller", controller, CONTROLLERS)
+    catalogue.accepted("plant_source", plant_source, PLANT_SOURCES)
     sc = Scenario(model=model, cycle=cycle, estimator=estimator, controller=controller,
                   noise=noise, seed=seed, rate_hz=rate_hz)
     design_model, plant_model = sc.resolved()
@@ -271,6 +344,7 @@ def plan(model: str, cycle: str, estimator: str, rate_hz: float, noise: bool, se
     ref = Reference(cyc, dt_ns * 1e-9, grade=sc.grade_frac)
     has_grade = getattr(cyc, "grade_frac", None) is not None
     nodes = nodes_for(estimator, monitor)
+    started = [n for n in nodes if not (n == "plant" and plant_source == "external")]
 
     def count(topic):
         return subscriber_count(topic, nodes, estimator, time_mode, controller)
@@ -300,7 +374,9 @@ def plan(model: str, cycle: str, estimator: str, rate_hz: float, noise: bool, se
         "energy_monitor": dict(common, run_dir=str(Path(out).resolve()), model=model,
                                design_model=design_model, plant=plant_model,
                                cycle=cycle, estimator=estimator, controller=sc.controller,
-                               noise=bool(noise), seed=int(seed)),
+                               noise=bool(noise), seed=int(seed),
+                               input_nodes=",".join(n for n in started
+                                                    if n != "energy_monitor")),
     }
     if estimator != "none":
         params["estimator"] = dict(common, kind=estimator, linear_model_path=lin_path,
@@ -358,25 +434,23 @@ def plan(model: str, cycle: str, estimator: str, rate_hz: float, noise: bool, se
             nodes, merged, params, vehicle_params or default_params_for(plant_model), lin))
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)  # before the monitor's check that run_dir exists
-    yaml_doc = {}
+    resolved: Dict[str, Dict] = {}
     built = {}
     for name in nodes:
         p = dict(merged.get(name, {}))
         p.update(params[name])
         built[name] = validate_node_params(name, p, classes)
-        yaml_doc[_node_key(name)] = {"ros__parameters": p}
+        resolved[name] = p
     window = built["plant"].ack_window_steps
     if window and built["energy_monitor"].ack_period_steps > window:
         raise ConfigError(f"node energy_monitor: ack_period_steps "
                           f"{built['energy_monitor'].ack_period_steps} exceeds the plant's "
                           f"flow-control window ack_window_steps {window}; accepted: 1 to "
                           f"{window}")
-    import yaml
-    (out / "params.yaml").write_text(yaml.safe_dump(yaml_doc, sort_keys=False))
-    return {"NODES": ",".join(nodes), "N_STEPS": int(ref.n_steps),
-            "VEHICLE": merged.get("plant", {}).get("params_path", ""),
-            "DESIGN_MODEL": design_model, "PLANT_MODEL": plant_model,
-            "DURATION_S": int(ref.n_steps) * dt_ns / 1e9}  # exact ns, one rounding
+    return RunPlan(nodes=tuple(started), params=resolved, n_steps=int(ref.n_steps),
+                   vehicle=merged.get("plant", {}).get("params_path", ""),
+                   design_model=design_model, plant_model=plant_model,
+                   duration_s=int(ref.n_steps) * dt_ns / 1e9)  # exact ns, one rounding
 
 
 def _provenance_params(nodes, merged, params, vehicle, lin) -> Dict[str, str]:
@@ -410,12 +484,15 @@ def _plan_main(argv: Sequence[str]) -> int:
                     help="node parameter overrides ('/**/<node>: {ros__parameters: ...}'), "
                          "merged over --defaults")
     ap.add_argument("--no-monitor", action="store_true")
+    ap.add_argument("--plant", default="sim", choices=PLANT_SOURCES,
+                    help="external: a vehicle driver takes the plant's place (NODES without it)")
     ap.add_argument("--out", required=True, type=Path)
     a = ap.parse_args(argv)
     try:
-        facts = plan(a.model, a.cycle, a.estimator, a.rate_hz, a.noise, a.seed,
-                     a.linear_model, a.out, a.defaults, a.time_mode, not a.no_monitor,
-                     overrides=a.params, controller=a.controller)
+        run = plan(a.model, a.cycle, a.estimator, a.rate_hz, a.noise, a.seed,
+                   a.linear_model, a.out, a.defaults, a.time_mode, not a.no_monitor,
+                   overrides=a.params, controller=a.controller, plant_source=a.plant)
+        run.write(a.out)
     except (ValueError, TypeError, KeyError, OSError) as exc:
         # ConfigError and the cores' ValueError name the item; no traceback for bad input
         msg = exc.args[0] if exc.args and isinstance(exc.args[0], str) else str(exc)
@@ -423,7 +500,7 @@ def _plan_main(argv: Sequence[str]) -> int:
             msg = f"{exc.filename}: {exc.strerror}"
         print(f"composed plan: error: {msg}", file=sys.stderr)
         return 2
-    for k, v in facts.items():
+    for k, v in run.facts().items():
         print(f"{k}={shlex.quote(str(v))}")
     return 0
 

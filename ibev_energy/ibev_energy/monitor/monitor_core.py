@@ -37,6 +37,10 @@ the loop topics that delivered at least one message and steps ``0 .. last_step``
 These definitions depend only on the set of messages, not on how they interleave
 across topics, so a bag replay reproduces the live counts.
 
+The nodes' own input counters come on ``run/input_counts`` (one record per node,
+:mod:`ibev_msgs_py.inputs_report`) and go into the report as ``input_rejections`` and
+``input_dropped``; the awaited nodes that never sent one are ``input_counts_missing``.
+
 Energies
 --------
 When ``plant/energy`` is on the bus (simulation) E1..E4, their splits, the friction
@@ -69,7 +73,7 @@ from dataclasses import dataclass, field
 from typing import Any, Deque, Dict, List, Mapping, Optional, Tuple
 
 from ibev_energy.metrics import indices
-from ibev_msgs_py import contract, provenance
+from ibev_msgs_py import contract, inputs_report, provenance
 # the shared validation pieces (one table of limits, one vocabulary, one throttle); the
 # names are part of this module's interface too (``ibev-analyse``, the monitor node)
 from ibev_msgs_py.validate import (KNOWN_JOINTS, LIMITS, REJECT_REASONS,  # noqa: F401
@@ -213,6 +217,10 @@ class MonitorConfig:
         Vehicle parameter file of the plant, for the drive-quality road load, rated power
         and the drive's K_c; None: the default set of the scenario's ``plant`` model
         (none known: the energy ratings and the class are null).
+    input_nodes : tuple of str
+        Fully qualified names of the nodes that publish ``run/input_counts``; the end of
+        a run waits for their records (:meth:`RunMonitor.inputs_in`) and the report lists
+        those that never came (``input_counts_missing``). Empty: none awaited.
     """
 
     rate_hz: float = 100.0
@@ -221,6 +229,7 @@ class MonitorConfig:
     scenario: Mapping[str, Any] = field(default_factory=dict)
     trace_points: int = 20000
     vehicle: Optional[str] = None
+    input_nodes: Tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         contract.dt_ns_from_rate(self.rate_hz)  # raises with the accepted range
@@ -292,6 +301,9 @@ class RunMonitor:
         self._watermark = -1  # steps <= watermark are finalised
         self.end_k: Optional[int] = None
         self.end_cycle: Optional[str] = None
+        # run/input_counts: the newest record of each node, and the unreadable ones
+        self.input_records: Dict[str, Dict[str, Any]] = {}
+        self.input_malformed = 0
         # energy bookkeeping of the plant: latest cumulative values and their step
         self.plant_energy: Optional[Dict[str, float]] = None
         self.plant_energy_k = -1
@@ -349,6 +361,11 @@ class RunMonitor:
         """
         if topic == contract.PLANT_START:
             return self._start(msg)
+        if topic == contract.INPUT_COUNTS:
+            records, bad = inputs_report.records_from_msg(msg)
+            self.input_records.update((r["node"], r) for r in records)
+            self.input_malformed += bad
+            return None
         if topic != contract.PROFILE_END and topic not in self.accepted:
             return None
         if log_time_ns is not None and topic in self.accepted:
@@ -700,6 +717,10 @@ class RunMonitor:
         return all(self._last_k.get(t, -1) >= self.end_k for t in LOOP_TOPICS
                    if self.accepted[t])
 
+    def inputs_in(self) -> bool:
+        """True once every node of ``config.input_nodes`` has sent its input counters."""
+        return all(n in self.input_records for n in self.config.input_nodes)
+
     def counters(self) -> Dict[str, Any]:
         """Missing/duplicate/rejected counters as of now (see module docstring)."""
         last = self.end_k if self.end_k is not None else self.last_step
@@ -839,6 +860,9 @@ class RunMonitor:
         })
         rep.update({k: sc[k] for k in provenance.KEYS if k in sc})
         rep.update(self.counters())
+        if self.input_records or self.input_malformed or self.config.input_nodes:
+            rep.update(inputs_report.report_fields(self.input_records, self.input_malformed,
+                                                   self.config.input_nodes))
         if rep["complete"]:  # a stopped run misses its rest anyway: complete false says it
             rep.update(lossless_fields(rep))
         rep["unavailable"] = unavailable

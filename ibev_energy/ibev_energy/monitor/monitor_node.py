@@ -1,52 +1,13 @@
 """``energy_monitor`` node: live energy indices, the run's bag and ``report.json``.
 
-Thin: parameters -> :class:`MonitorNodeParams`; every contract loop topic, plus
-``reference/end``, is subscribed **raw** (serialized bytes): the bytes go verbatim into
-the bag (:class:`ibev_energy.monitor.bag.BagRecorder`, rosbag2 v9, mcap, zstd chunks) and are
-decoded for the pure core (:class:`ibev_energy.monitor.monitor_core.RunMonitor`), the core
-``ibev-analyse`` replays the bag through, so the bag alone reproduces the report. A loop
-message is decoded in one pass by :class:`ibev_msgs_py.cdr_fast.FastDecoder`, which returns
-exactly what ``ibev-analyse``'s decoder (rosbags typestore + ``validate.decode``) gives, or
-declines; declined messages (every one that decoding rejects, big-endian or odd bytes)
-and ``reference/end`` go that reference way (all of them with ``fast_decode`` false).
-
-* ``energy/indices`` (``diagnostic_msgs/DiagnosticArray``, status ``energy``) is published
-  every ``publish_period_s`` of wall time (steady clock, also in sim mode) and recorded;
-  the bag's pending chunk is closed and flushed every ``flush_period_s``, so a killed
-  monitor leaves a bag readable up to its last chunk.
-* Bad messages (NaN, inf, out-of-range values, wrong array lengths, unknown joints,
-  off-grid, stale, duplicated or out-of-order stamps) are rejected by the core, counted
-  per topic and reason, and logged once per burst (``warn_quiet_s``).
-* Flow control (sim mode): the monitor is outside the lock-step ring, so it tells the plant
-  how far it has got: ``energy/ack`` (``std_msgs/Header``, not recorded) stamped with the
-  newest ``plant/energy`` it has accepted (t_{k+1}: it has step k), every
-  ``ack_period_steps`` steps. A plant with ``ack_window_steps`` W > 0 publishes no step
-  more than W past it, so no reader history (depth ``queue_depth``, at least the
-  contract's 100 > W) can overflow however slow the monitor is; ``ack_period_steps`` must
-  not exceed W (``composed plan`` checks it), or the plant holds a step until its
-  ``ack_timeout_s``.
-* Reader history: ``queue_depth`` per raw subscription; 0 = the contract's loop depth in
-  sim mode (flow control bounds the lag) and :data:`REALTIME_QUEUE_DEPTH` in realtime mode,
-  where a driver cannot wait: a monitor that falls behind by more than that loses samples.
-* Finish: when ``reference/end`` has arrived and the core holds the last step's command
-  and (if the plant publishes it) the final ``plant/energy``: writes ``report.json``
-  (``complete: true``), closes the bag, node done. ``complete`` says that the run reached
-  its end, not that nothing was lost: a complete report with ``missing_steps > 0`` (steps
-  never received, e.g. dropped from a full reader history) also carries ``lossless:
-  false`` and ``loss`` (one sentence; ``monitor_core.lossless_fields``), and a warning is
-  logged;
-  the figures integrated from the samples (``sampled``, the per-step statistics, ``steps``)
-  then lack those steps, while the ``plant/energy`` books (cumulative) stay exact. A
-  lossless report has no such key, so ``ibev-analyse`` (the same core, without this node)
-  reproduces it from the bag, a lossy one too (the fields come from the core).
-* SIGINT / SIGTERM (or a node failure): ``destroy_node`` writes ``report.json`` with
-  ``complete: false``, ``last_step`` and ``stopped``, and closes the bag.
-* The time master gone: once every plant sample topic (``clock``, ``plant/*``) that had a
-  writer has none (the plant or driver ended before the end of the cycle), the monitor
-  takes what its readers still hold and then stops by itself (``stopped: "time master
-  gone"``): a SIGTERM right after the plant's exit would drop what it flushed last.
-* It writes nothing outside ``run_dir``: ``bag_name`` and ``report_name`` must be plain
-  names, and the bag must not exist yet.
+Thin: parameters -> :class:`MonitorNodeParams`; every contract loop topic and
+``reference/end`` is subscribed raw, written verbatim into the bag
+(:class:`ibev_energy.monitor.bag.BagRecorder`) and decoded
+(:class:`ibev_msgs_py.cdr_fast.FastDecoder`) for the pure core
+(:class:`ibev_energy.monitor.monitor_core.RunMonitor`) that ``ibev-analyse`` replays the bag
+through, so the bag alone reproduces the report. Flow control (``energy/ack``), the end of a
+run (every topic at its last step, or :data:`END_GRACE_S`), the time master gone, and
+shutdown are described in docs/ros_runtime.md.
 """
 
 from __future__ import annotations
@@ -56,7 +17,7 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Dict, Optional
+from typing import Any, Dict, Optional, Tuple
 
 from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.clock import Clock, ClockType
@@ -162,6 +123,10 @@ class MonitorNodeParams:
                               "(ibev_msgs_py.cdr_fast; same values and rejections); false: "
                               "rosbags decoder + validate.decode for every message",
                               read_only=True)
+    input_nodes: str = param("", "comma-separated names of the nodes (in this node's "
+                             "namespace) whose run/input_counts the end of a run awaits, "
+                             "at most END_GRACE_S (composed plan sets them); empty: none",
+                             read_only=True)
     queue_depth: int = param(0, "history depth of each recorded subscription; 0: the "
                              f"contract's {contract.LOOP_QOS.depth} in sim mode (flow control "
                              f"bounds the lag), {REALTIME_QUEUE_DEPTH} in realtime mode (a "
@@ -177,6 +142,16 @@ class MonitorNodeParams:
         _plain_name("bag_name", self.bag_name)
         _plain_name("report_name", self.report_name)
         _plain_name("progress_name", self.progress_name)
+        for name in self.input_node_names():
+            if not name.replace("_", "a").isalnum() or name[0].isdigit():
+                raise ValueError(f"input_nodes: {name!r} in {self.input_nodes!r} is not "
+                                 "accepted; accepted: node names (letters, digits, '_'; not "
+                                 "starting with a digit), comma-separated, in this node's "
+                                 "namespace")
+
+    def input_node_names(self) -> Tuple[str, ...]:
+        """The names of ``input_nodes``."""
+        return tuple(n.strip() for n in self.input_nodes.split(",") if n.strip())
 
     def history_depth(self) -> int:
         """The depth of the recorded subscriptions (``queue_depth``, 0 resolved by mode)."""
@@ -237,17 +212,19 @@ class EnergyMonitor(IbevNode):
         window = p.window_steps or None
         scenario = p.scenario()
         vehicle = str(Path(p.vehicle_path).resolve()) if p.vehicle_path else None
+        namespace = self.get_namespace()
+        input_nodes = tuple(bagio.resolve(namespace, n) for n in p.input_node_names())
         self.core = RunMonitor(MonitorConfig(rate_hz=p.rate_hz, origin_ns=origin,
                                              window_steps=window, scenario=scenario,
                                              trace_points=0,  # plots come from the bag
-                                             vehicle=vehicle))
+                                             vehicle=vehicle, input_nodes=input_nodes))
         self.throttle = BurstThrottle(p.warn_quiet_s)
         #: one-pass CDR decoder of the loop topics (None: every message the reference way)
         self.fast: Optional[FastDecoder] = FastDecoder() if p.fast_decode else None
-        namespace = self.get_namespace()
         meta = dict(scenario, rate_hz=float(p.rate_hz), time_mode=p.time_mode,
                     origin_ns=origin, window_steps=window, namespace=namespace,
-                    node=self.get_fully_qualified_name(), vehicle_path=vehicle)
+                    node=self.get_fully_qualified_name(), vehicle_path=vehicle,
+                    input_nodes=list(input_nodes))
         topics = [(self.resolve_topic_name(n), t) for n, t in bagio.recorded_topics()]
         self.recorder = bagio.BagRecorder(
             self.bag_path, topics, meta,
@@ -305,7 +282,8 @@ class EnergyMonitor(IbevNode):
 
     def _make_callback(self, name: str, resolved: str, msgtype: str):
         core, rec, fast = self.core, self.recorder, self.fast
-        check_end = name in (contract.COMMAND, contract.PLANT_ENERGY, contract.PROFILE_END)
+        check_end = name in (contract.COMMAND, contract.PLANT_ENERGY, contract.PROFILE_END,
+                             contract.INPUT_COUNTS)
         ack = name == contract.PLANT_ENERGY and self.pub_ack is not None
 
         def on_raw(raw: bytes) -> None:
@@ -348,18 +326,20 @@ class EnergyMonitor(IbevNode):
         self.finish()
 
     def _end_of_run(self) -> None:
-        """The run reached its end: complete once every topic has its last step, or after
-        :data:`END_GRACE_S` (then the missing ones are counted)."""
+        """The run reached its end: complete once every topic has its last step and every
+        awaited node its input counters, or after :data:`END_GRACE_S` (then what is missing
+        is counted)."""
         if self._closed:
             return
         now_s = time.monotonic()
+        everything = self.core.all_at_end() and self.core.inputs_in()
         if self._ending_since_s is None:
             self._ending_since_s = now_s
-            if not self.core.all_at_end():
+            if not everything:
                 self.create_timer(0.05, self.guard(self._end_of_run),
                                   clock=Clock(clock_type=ClockType.STEADY_TIME))
                 return
-        if self.core.all_at_end() or now_s - self._ending_since_s > END_GRACE_S:
+        if everything or now_s - self._ending_since_s > END_GRACE_S:
             self._complete()
 
     def _ack(self, stamp_ns: int) -> None:

@@ -8,6 +8,7 @@ import traceback
 import weakref
 from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
 
+from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.node import Node
 from rclpy.serialization import deserialize_message
 from rclpy.task import Future
@@ -17,7 +18,7 @@ try:
 except ImportError:  # pragma: no cover - every rclpy of Jazzy has it
     _RCLError = RuntimeError
 
-from ibev_msgs_py import cdr, contract
+from ibev_msgs_py import cdr, contract, convert
 from ibev_msgs_py.errors import ConfigError, _file_error_types, config_file_error
 from ibev_msgs_py.linear_model import LinearModel
 from ibev_msgs_py.ros.params import declare_dataclass
@@ -84,6 +85,8 @@ class IbevNode(Node):
         self.shutdown_errors = 0
         #: :class:`~ibev_msgs_py.validate.InputGuard` of a node that validates its inputs
         self.inputs: Optional[InputGuard] = None
+        self._pub_input_counts = None
+        self._input_counts_sent = False
         #: realtime: the gate that holds inputs until ``plant/start`` (:meth:`await_start`)
         self.start_gate: Optional[StartGate] = None
         self._start_hooks: List[Callable[[int], None]] = []
@@ -98,13 +101,33 @@ class IbevNode(Node):
         self.inputs = InputGuard(dt_ns, origin_ns, quiet_s=quiet_s,
                                  log=lambda text: self.get_logger().warning(text),
                                  tolerance_ns=0 if exact else None)
+        self._pub_input_counts = self.pub(DiagnosticArray, contract.INPUT_COUNTS)
         return self.inputs
+
+    def publish_input_counts(self) -> bool:
+        """Publish the input counters on ``run/input_counts`` (latched), once per node.
+
+        Called when the node finishes (or fails). A node stopped by a signal sends nothing:
+        the signal has shut its context down. Returns True if the record went out now.
+        """
+        if self._pub_input_counts is None or self._input_counts_sent:
+            return False
+        summary = self.input_summary()
+        if summary is None:
+            return False
+        try:
+            self._pub_input_counts.publish(convert.input_counts_to_msg(summary))
+        except Exception:  # noqa: BLE001 - the context may be shutting down
+            return False
+        self._input_counts_sent = True
+        return True
 
     def input_summary(self) -> Optional[Dict[str, Any]]:
         """``{"node", "rejected", "rejected_total"}`` of ``self.inputs`` (None without one).
 
-        :func:`run_nodes` prints it as one ``IBEV_INPUTS {json}`` stdout line per node when
-        the nodes finish or are stopped (SIGINT/SIGTERM); override to report otherwise.
+        :meth:`publish_input_counts` sends it on ``run/input_counts`` when the node finishes;
+        :func:`run_nodes` also prints it as one ``IBEV_INPUTS {json}`` log line (for a human
+        reader; nothing reads it back). Override to add to it.
         """
         if self.inputs is None:
             return None
@@ -290,8 +313,9 @@ class IbevNode(Node):
 
     # -- end -----------------------------------------------------------------------
     def finish(self) -> None:
-        """Mark this node done (its main loop returns)."""
+        """Publish the input counters and mark this node done (its main loop returns)."""
         if not self.done.done():
+            self.publish_input_counts()
             self.done.set_result(self.failure is None)
 
     def fail(self, message: str) -> None:
