@@ -124,3 +124,15 @@ def heavy_vehicle(tmp_path):
     heavy.write_text(text.replace(line, line.replace("value: 700.0", "value: 900.0")
                                   .replace("range: [600.0, 850.0]", "range: [600.0, 1000.0]")))
     return heavy
+
+
+@pytest.fixture(scope="session")
+def imk1_linear_model(tmp_path_factory):
+    """IMK-1 linearized on the default vehicle, as ``ibev-linearize --json`` writes it (the
+    design file estimator and controller read). Read-only: copy it to change it."""
+    import json
+
+    from ibev_plant.linearize import linearize
+    path = tmp_path_factory.mktemp("imk1_linear_model") / "linear_model.json"
+    path.write_text(json.dumps(linearize("IMK-1").to_dict()))
+    return path

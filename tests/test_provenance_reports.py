@@ -1,8 +1,6 @@
 """Every report says what produced it: the offline report and the ROS run's plan carry the
 code version, the package versions and a hash of the resolved parameters."""
 
-import json
-
 import pytest
 
 from ibev_msgs_py import provenance
@@ -23,18 +21,16 @@ def test_offline_report_hash_follows_the_scenario():
 
 
 @pytest.fixture(scope="module")
-def planned(tmp_path_factory):
+def planned(tmp_path_factory, imk1_linear_model):
     from ibev_energy.monitor import composed
-    from ibev_plant.linearize import linearize
 
     base = tmp_path_factory.mktemp("plan")
     (base / "c.csv").write_text(CYCLE)
-    (base / "lin.json").write_text(json.dumps(linearize("IMK-1").to_dict()))
 
     def monitor_block(name, seed=0):
         out = base / name
         return composed.plan("IMK-1", str(base / "c.csv"), "kalman", 100.0, False, seed,
-                             base / "lin.json", out).params["energy_monitor"]
+                             imk1_linear_model, out).params["energy_monitor"]
 
     return monitor_block
 

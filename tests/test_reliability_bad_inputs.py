@@ -37,6 +37,7 @@ complete before the last genuine command.
 import io
 import json
 import math
+import shutil
 import sys
 from pathlib import Path
 from types import SimpleNamespace
@@ -505,12 +506,10 @@ def run_loop(base: Path, mode: str):
 
 
 @pytest.fixture(scope="module")
-def runs(tmp_path_factory):
-    from ibev_plant.linearize import linearize
-
+def runs(tmp_path_factory, imk1_linear_model):
     base = tmp_path_factory.mktemp("bad_inputs")
     (base / "uphill.csv").write_text(CYCLE)
-    (base / "linear_model.json").write_text(json.dumps(linearize("IMK-1").to_dict()))
+    shutil.copy(imk1_linear_model, base / "linear_model.json")
     return {mode: run_loop(base, mode) for mode in ("clean", "bad", "ahead")}
 
 

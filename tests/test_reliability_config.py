@@ -136,12 +136,9 @@ def test_vehicle_parameter_file_through_the_plant_params_path(tmp_path):
 # ------------------------------------------------------------------ composed plan, in process
 
 
-@pytest.fixture(scope="module")
-def linear_model(tmp_path_factory):
-    from ibev_plant.linearize import linearize
-    path = tmp_path_factory.mktemp("lin") / "linear_model.json"
-    path.write_text(json.dumps(linearize("IMK-1").to_dict()))
-    return path
+@pytest.fixture
+def linear_model(imk1_linear_model):
+    return imk1_linear_model
 
 
 def plan(tmp_path, linear_model, overrides=None, **kw):

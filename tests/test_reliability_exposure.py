@@ -246,14 +246,11 @@ def test_security_doc_says_how_to_enable_sros2():
         assert item in text, item
 
 
-def test_params_file_cannot_move_the_run_directory(tmp_path, capsys):
+def test_params_file_cannot_move_the_run_directory(tmp_path, capsys, imk1_linear_model):
     """``run_cycle.sh --params`` cannot set ``run_dir``: ``composed plan`` owns it."""
-    import json
     from ibev_energy.monitor.composed import plan
     from ibev_msgs_py.errors import ConfigError
-    from ibev_plant.linearize import linearize
-    lin = tmp_path / "linear_model.json"
-    lin.write_text(json.dumps(linearize("IMK-1").to_dict()))
+    lin = imk1_linear_model
     p = tmp_path / "p.yaml"
     p.write_text("/**/energy_monitor:\n  ros__parameters:\n    run_dir: /tmp\n")
     with pytest.raises(ConfigError, match="energy_monitor.run_dir: set by run_cycle.sh"):

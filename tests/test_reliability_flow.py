@@ -33,6 +33,7 @@ monitor's history depth by mode.
 """
 
 import json
+import shutil
 import threading
 import time
 from pathlib import Path
@@ -180,12 +181,10 @@ class Run:
 
 
 @pytest.fixture(scope="module")
-def base(tmp_path_factory):
-    from ibev_plant.linearize import linearize
-
+def base(tmp_path_factory, imk1_linear_model):
     path = tmp_path_factory.mktemp("flow")
     (path / "flow.csv").write_text(CYCLE)
-    (path / "linear_model.json").write_text(json.dumps(linearize("IMK-1").to_dict()))
+    shutil.copy(imk1_linear_model, path / "linear_model.json")
     return path
 
 

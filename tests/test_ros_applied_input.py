@@ -264,14 +264,9 @@ def test_realtime_controller_bounded_wait_for_the_motor_sample(ros_nodes, spin_u
 
 
 # ------------------------------------------------------------------ planner and parameters
-@pytest.fixture(scope="module")
-def linear_model(tmp_path_factory):
-    import json
-
-    from ibev_plant.linearize import linearize
-    path = tmp_path_factory.mktemp("lin") / "linear_model.json"
-    path.write_text(json.dumps(linearize("IMK-1").to_dict()))
-    return path
+@pytest.fixture
+def linear_model(imk1_linear_model):
+    return imk1_linear_model
 
 
 @pytest.mark.parametrize("estimator, controller, motor, command, est_kc, ctl_kc", [
