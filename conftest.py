@@ -21,6 +21,7 @@ import signal
 import tempfile
 import time
 import uuid
+from pathlib import Path
 
 import pytest
 
@@ -84,6 +85,22 @@ def no_survivors():
     pytest.fail(f"{len(left)} process(es) outlived the test by {SURVIVOR_GRACE_S:g} s "
                 f"(killed now): " + "; ".join(f"{pid}: {cmd}" for pid, cmd in left.items()),
                 pytrace=False)
+
+
+#: Tests (node ids) and whole modules measured to take a second or more (scripts/slow_tests.py).
+SLOW_TESTS = Path(__file__).resolve().parent / "tests" / "slow_tests.txt"
+
+
+def pytest_collection_modifyitems(config, items):
+    """Mark the measured slow tests ``slow`` (``scripts/test.sh --quick`` leaves them out)."""
+    try:
+        lines = SLOW_TESTS.read_text().splitlines()
+    except FileNotFoundError:
+        return
+    listed = {ln.strip() for ln in lines if ln.strip() and not ln.startswith("#")}
+    for item in items:
+        if item.nodeid in listed or item.nodeid.split("::")[0] in listed:
+            item.add_marker(pytest.mark.slow)
 
 
 @pytest.hookimpl(hookwrapper=True)
