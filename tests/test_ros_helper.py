@@ -161,3 +161,36 @@ def test_exit_timer_ends_a_process_stuck_holding_the_gil(hang):
         "sys.exit(0)\n")
     proc = procs.run([sys.executable, "-c", script], 300.0)
     assert proc.returncode == (7 if hang else 0), proc.describe()
+
+
+def test_a_sigint_raised_while_the_executor_error_is_handled_still_stops_cleanly(
+        monkeypatch, ros_env):
+    """SIGINT: rclpy's handler shuts the context down (the executor raises an RCLError) and
+    Python raises the KeyboardInterrupt at its next call, here inside the handler of that
+    error (seen under load: a profile exited -2 with a traceback). Still a clean stop."""
+    from ibev_msgs_py.ros import run as run_mod
+    monkeypatch.setenv("ROS_DOMAIN_ID", ros_env()["ROS_DOMAIN_ID"])
+
+    armed, raised = [], []
+
+    def spin_hit_by_sigint(nodes, executor, timeout_s=None):
+        rclpy.shutdown()  # what the signal handler does
+        armed.append(True)
+        raise run_mod._RCLError("failed to initialize wait set: the given context is not "
+                                "valid")
+
+    real = rclpy.get_default_context
+
+    def default_context(*args, **kwargs):
+        if armed and not raised:
+            raised.append(True)
+            raise KeyboardInterrupt  # the signal's Python side, delivered late
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(run_mod, "spin_nodes", spin_hit_by_sigint)
+    monkeypatch.setattr(run_mod.rclpy, "get_default_context", default_context)
+    try:
+        rc = run_mod.run_nodes([lambda: IbevNode("stopped_by_sigint")], args=["x"])
+    except KeyboardInterrupt:
+        pytest.fail("the late KeyboardInterrupt escaped run_nodes (a traceback, exit -2)")
+    assert rc == 0 and raised

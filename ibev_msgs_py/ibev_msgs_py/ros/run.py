@@ -158,7 +158,13 @@ def run_nodes(factories: Sequence[Callable[[], IbevNode]], args: Optional[List[s
     except (KeyboardInterrupt, ExternalShutdownException):
         stopped = True  # a signal (at any point): stop cleanly
     except _RCLError:
-        if _context_ok(rclpy.get_default_context()):
+        try:
+            genuine = _context_ok(rclpy.get_default_context())
+        except KeyboardInterrupt:
+            # the SIGINT whose handler shut the context down: Python raises its
+            # KeyboardInterrupt at the first call after the executor's error
+            genuine = False
+        if genuine:
             raise  # a genuine rcl error
         stopped = True  # the executor hit the context a signal had just shut down
     rc = 1 if any(n.failure is not None for n in nodes) else 0
