@@ -194,6 +194,17 @@ def stamp_ns(step: int, dt_ns: int) -> int:
     return step * dt_ns
 
 
+def nearest_step(stamp_ns: int, dt_ns: int, origin_ns: int = 0) -> Tuple[int, int]:
+    """The step grid's one rule: ``(k, off_ns)``, the step nearest to ``stamp_ns`` on
+    ``t_k = origin_ns + k dt_ns`` and the stamp's distance from it (integer maths; a
+    jittered driver stamp maps to its step, and the caller judges ``off_ns``)."""
+    if dt_ns <= 0:
+        raise ValueError(f"dt_ns must be > 0, got {dt_ns}")
+    half = dt_ns // 2
+    k, rem = divmod(int(stamp_ns) - int(origin_ns) + half, dt_ns)
+    return int(k), int(rem - half)
+
+
 def dt_ns_from_rate(rate_hz: float) -> int:
     """Control period in integer nanoseconds for ``rate_hz`` (accepted: 1 to 10000 Hz)."""
     if not (1.0 <= float(rate_hz) <= 10000.0):

@@ -91,16 +91,6 @@ def stamp_of(msg) -> int:
     return time_to_ns(hdr.stamp)
 
 
-def step_of(stamp_ns: int, dt_ns: int, t0_ns: int = 0) -> int:
-    """Control step index of ``stamp_ns``: ``round((stamp - t0) / dt)``, integer maths.
-
-    Rounds to the nearest step so a realtime driver's jittered stamps map to a step.
-    """
-    if dt_ns <= 0:
-        raise ValueError(f"dt_ns must be > 0, got {dt_ns}")
-    return (int(stamp_ns) - int(t0_ns) + dt_ns // 2) // dt_ns
-
-
 # --------------------------------------------------------------------------- clock
 def clock_to_msg(stamp_ns: int, out: Optional[Clock] = None) -> Clock:
     """``rosgraph_msgs/Clock`` for simulated time ``stamp_ns`` (refills ``out`` if given)."""

@@ -398,6 +398,26 @@ class _Steps:
                 del self.lo[0], self.hi[0]
 
 
+def step_on_grid(topic: str, stamp_ns: int, origin_ns: int, dt_ns: int,
+                 tolerance_ns: int) -> int:
+    """Step of ``stamp_ns`` on ``t_k = origin_ns + k dt_ns`` (:func:`contract.nearest_step`),
+    the one stamp-to-step rule of every node and the monitor.
+
+    Raises
+    ------
+    Rejected
+        ``stale`` before the origin, ``off_grid`` further than ``tolerance_ns`` from a step.
+    """
+    if int(stamp_ns) < origin_ns:
+        raise Rejected("stale", f"{topic}: stamp {stamp_ns} ns is before the origin "
+                       f"{origin_ns} ns")
+    k, off = contract.nearest_step(stamp_ns, dt_ns, origin_ns)
+    if abs(off) > tolerance_ns:
+        raise Rejected("off_grid", f"{topic}: stamp {stamp_ns} ns is {off} ns off the {dt_ns} "
+                       "ns step grid")
+    return k
+
+
 class InputGuard:
     """Stamp checks, rejection counters and the burst throttle of one node's inputs.
 
@@ -451,16 +471,7 @@ class InputGuard:
 
     # ------------------------------------------------------------------ stamps
     def _grid(self, topic: str, stamp_ns: int, origin_ns: int) -> int:
-        rel = int(stamp_ns) - origin_ns
-        if rel < 0:
-            raise Rejected("stale", f"{topic}: stamp {stamp_ns} ns is before the origin "
-                           f"{origin_ns} ns")
-        half = self.dt_ns // 2
-        k, rem = divmod(rel + half, self.dt_ns)
-        if abs(rem - half) > self.tolerance_ns:
-            raise Rejected("off_grid", f"{topic}: stamp {stamp_ns} ns is {rem - half} ns off "
-                           f"the {self.dt_ns} ns step grid")
-        return int(k)
+        return step_on_grid(topic, stamp_ns, origin_ns, self.dt_ns, self.tolerance_ns)
 
     def step_of(self, topic: str, stamp_ns: int) -> int:
         """Step of ``stamp_ns`` on the grid, without recording it (``stale`` / ``off_grid``)."""

@@ -30,13 +30,16 @@ def test_contract_stamps_of_many_steps_round_trip():
     for k in (0, 1, 7, 179_999):
         s = contract.stamp_ns(k, dt_ns)
         assert convert.time_to_ns(convert.ns_to_time(s)) == k * 10_000_000
-        assert convert.step_of(s, dt_ns) == k
+        assert contract.nearest_step(s, dt_ns) == (k, 0)
 
 
 @pytest.mark.parametrize("jitter_ns,expected", [(0, 5), (4_999_999, 5), (-5_000_000, 5),
                                                 (5_000_000, 6)])
-def test_step_of_rounds_to_nearest(jitter_ns, expected):
-    assert convert.step_of(5 * 10_000_000 + jitter_ns, 10_000_000) == expected
+def test_nearest_step_rounds_a_jittered_stamp(jitter_ns, expected):
+    off_ns = jitter_ns - (expected - 5) * 10_000_000
+    assert contract.nearest_step(5 * 10_000_000 + jitter_ns, 10_000_000) == (expected, off_ns)
+    with pytest.raises(ValueError, match="dt_ns must be > 0"):
+        contract.nearest_step(0, 0)
 
 
 def test_labelled_round_trip_is_bit_exact():

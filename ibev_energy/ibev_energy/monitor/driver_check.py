@@ -59,7 +59,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple
 
-from ibev_msgs_py import contract, convert, validate
+from ibev_msgs_py import contract, validate
 from ibev_msgs_py.validate import Rejected
 
 #: What a driver publishes (required), may publish, and must not publish (simulation only).
@@ -378,7 +378,7 @@ class DriverCheck:
             st.stamp_reasons.setdefault(rej.reason, _Count()).hit(rej.detail)
             if rej.reason == "off_grid" and st.last_k is not None:
                 # a sample, badly stamped: its nearest step is not also a gap
-                near = convert.step_of(stamp, self.dt_ns, guard.origin_ns)
+                near = contract.nearest_step(stamp, self.dt_ns, guard.origin_ns)[0]
                 if near == st.last_k + 1:
                     st.last_k = near
             return

@@ -79,7 +79,7 @@ from ibev_msgs_py import contract, inputs_report, provenance
 from ibev_msgs_py.validate import (KNOWN_JOINTS, LIMITS, REJECT_REASONS,  # noqa: F401
                                    BurstThrottle, Rejected)
 from ibev_msgs_py.validate import decode as _decode
-from ibev_msgs_py.validate import stamp_of
+from ibev_msgs_py.validate import stamp_of, step_on_grid
 
 #: Joules per watt-hour (the runner's constant).
 J_PER_WH = indices.J_PER_WH
@@ -285,7 +285,6 @@ class RunMonitor:
         self.config = config
         self.dt_ns = config.dt_ns
         self.dt_s = self.dt_ns * 1e-9
-        self._half_dt_ns = self.dt_ns // 2
         self._quarter_dt_ns = self.dt_ns // 4
         self.window = config.window
         self.origin_ns: Optional[int] = (None if config.origin_ns is None
@@ -334,17 +333,11 @@ class RunMonitor:
         per = self.rejected.setdefault(topic, {})
         per[reason] = per.get(reason, 0) + 1
 
-    def step_of(self, stamp_ns: int) -> int:
-        """Step index of a stamp (raises :class:`Rejected` off the grid or before origin)."""
+    def step_of(self, stamp_ns: int, topic: str = "stamp") -> int:
+        """Step index of a stamp, a quarter period of jitter accepted
+        (:func:`ibev_msgs_py.validate.step_on_grid`: ``stale``, ``off_grid``)."""
         assert self.origin_ns is not None
-        rel = stamp_ns - self.origin_ns
-        if rel < 0:
-            raise Rejected("stale", f"stamp {stamp_ns} ns before the origin {self.origin_ns} ns")
-        k, rem = divmod(rel + self.dt_ns // 2, self.dt_ns)
-        if abs(rem - self.dt_ns // 2) > self.dt_ns // 4:
-            raise Rejected("off_grid", f"stamp {stamp_ns} ns is {rem - self.dt_ns // 2} ns off the "
-                           f"{self.dt_ns} ns grid")
-        return int(k)
+        return step_on_grid(topic, stamp_ns, self.origin_ns, self.dt_ns, self._quarter_dt_ns)
 
     def feed(self, topic: str, msg: Any, log_time_ns: Optional[int] = None) -> Optional[Rejected]:
         """Validate and file one message; return the rejection or None if accepted.
@@ -377,7 +370,7 @@ class RunMonitor:
             if topic == contract.PROFILE_END:
                 if self.origin_ns is None:
                     self.origin_ns = stamp
-                self.end_k = self.step_of(stamp)
+                self.end_k = self.step_of(stamp, topic)
                 self.end_cycle = str(getattr(msg, "frame_id", "")) or None
                 return None
         except Rejected as rej:
@@ -450,11 +443,7 @@ class RunMonitor:
             origin = self.origin_ns
             if origin is None:
                 origin = self.origin_ns = stamp - (self.dt_ns if end_stamped else 0)
-            # step_of inline for the usual on-grid stamp; step_of itself raises otherwise
-            half = self._half_dt_ns
-            k, rem = divmod(stamp - origin + half, self.dt_ns)
-            if stamp < origin or abs(rem - half) > self._quarter_dt_ns:
-                k = self.step_of(stamp)
+            k = step_on_grid(topic, stamp, origin, self.dt_ns, self._quarter_dt_ns)
             if end_stamped:
                 k -= 1
             if k < 0:
