@@ -92,7 +92,10 @@ SLOW_TESTS = Path(__file__).resolve().parent / "tests" / "slow_tests.txt"
 
 
 def pytest_collection_modifyitems(config, items):
-    """Mark the measured slow tests ``slow`` (``scripts/test.sh --quick`` leaves them out)."""
+    """Mark the measured slow tests ``slow`` (``scripts/test.sh --quick`` leaves them out);
+    ``IBEV_SLOW_LIST=off`` leaves them unmarked (to measure them again)."""
+    if os.environ.get("IBEV_SLOW_LIST") == "off":
+        return
     try:
         lines = SLOW_TESTS.read_text().splitlines()
     except FileNotFoundError:

@@ -2,14 +2,15 @@
 
 Usage::
 
-    scripts/test.sh --quick -q --durations=0 > durations.log
+    IBEV_SLOW_LIST=off scripts/test.sh --quick -q --durations=0 > durations.log
     .venv/bin/python scripts/slow_tests.py durations.log [--threshold-s 1.0] > tests/slow_tests.txt
 
 A test whose call and setup take at least the threshold is listed by its node id; a module
 whose setup phase (a module fixture) takes that long is listed as a whole (its fixture is
 paid by whichever of its tests runs first). The root ``conftest.py`` marks the listed tests
 ``slow``, so ``scripts/test.sh --quick`` (``-m "not slow"``) leaves them out; the full suite
-runs them all the same. Already slow-marked tests are not in the log and stay marked.
+runs them all the same. ``IBEV_SLOW_LIST=off`` measures the listed tests too; the tests
+marked slow in their code are not in the log and stay marked.
 """
 
 from __future__ import annotations
