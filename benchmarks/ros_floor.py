@@ -238,14 +238,17 @@ def floor_processes(steps: int, domain_id: int, timeout_s: float = 900.0) -> flo
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "floor.json"
         run_children([[PY, __file__, "--child", r, "--steps", str(steps), "--out", str(out)]
-                      for r in ROLES], env, timeout_s)
+                      for r in ROLES], env, timeout_s, result=out)
         return json.loads(out.read_text())["per_step_s"]
 
 
-def run_children(cmds, env, timeout_s: float = 900.0) -> int:
+def run_children(cmds, env, timeout_s: float = 900.0, result=None) -> int:
     """Start ``cmds`` in order, wait for the last (the one that times), then give the others
     60 s to finish; whatever still runs is terminated (killed after 10 s), with a warning:
     the timing is complete by then. The last one's exit code.
+
+    ``result``: the file the timed child writes; one missing after a clean exit is an error
+    that shows every child's exit status and log tail (before their logs go).
 
     The children stay in this process's group (a ``killpg`` of the benchmark reaches them)
     and get SIGTERM if this process dies. If the timed child does not end within
@@ -271,6 +274,9 @@ def run_children(cmds, env, timeout_s: float = 900.0) -> int:
                           "timed process ended; stopped", file=sys.stderr, flush=True)
             if rc != 0:
                 raise RuntimeError(f"the timed child exited {rc}:\n" + _describe(children))
+            if result is not None and not Path(result).exists():
+                raise RuntimeError(f"the timed child exited 0 without writing {result}:\n"
+                                   + _describe(children))
             return rc
         finally:
             for child in children:

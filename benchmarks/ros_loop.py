@@ -163,7 +163,8 @@ def ring_processes(trips: int, domain_id: int, timeout_s: float = 900.0,
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "rtts.json"
         ros_floor.run_children([[PY, __file__, "--ring-child", str(i), "--trips", str(trips),
-                                 "--rtt-out", str(out)] for i in (1, 2, 0)], env, timeout_s)
+                                 "--rtt-out", str(out)] for i in (1, 2, 0)], env, timeout_s,
+                                result=out)
         return json.loads(out.read_text())
 
 
@@ -171,6 +172,9 @@ def _ring_child(index: int, trips: int, rtt_out: str) -> int:
     rc, node = ros_floor.run_one_node(_ring_node(index, trips))
     if index == 0 and node is not None:
         Path(rtt_out).write_text(json.dumps(node.rtts))
+    elif index == 0:
+        print(f"ring node 0: no node was built (run_nodes status {rc}); no round trips",
+              file=sys.stderr, flush=True)
     return rc
 
 

@@ -27,3 +27,8 @@
     u_max: 1.0
     q_diag: ""                   # empty: the paper's LQI weights of the design model
     ready_timeout_s: 60.0
+    # wall-clock silence of the estimator (with references waiting) before the one warning
+    # "not commanding". The node's default, 1 s, is for a real drive; a descheduled
+    # estimator on a shared 2-core machine was silent 4.4 s with no node dead (load average
+    # 20). 5 s keeps the warning ahead of the plant's 10 s watchdog above.
+    state_timeout_s: 5.0

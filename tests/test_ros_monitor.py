@@ -287,6 +287,14 @@ def test_parameters_rejected(tmp_path, kwargs, match):
         MonitorNodeParams(**p)
 
 
+def _flushed_steps(bag) -> int:
+    """Steps of the part of a live monitor's bag on disk (its flushed chunks)."""
+    try:
+        return int(analyse.analyse_bag(bag)[0]["steps"])
+    except Exception:  # noqa: BLE001 - no chunk on disk yet
+        return 0
+
+
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM, signal.SIGKILL])
 def test_signals_on_the_console_script(tmp_path, sig, ros_domain, ros_env):
     """The real ``energy_monitor`` process: SIGINT/SIGTERM -> report complete=false, bag
@@ -333,7 +341,9 @@ def test_signals_on_the_console_script(tmp_path, sig, ros_domain, ros_env):
             ex.spin_once(timeout_sec=0.001)
         wait(lambda: seen and seen[-1]["messages_total"] >= n_msgs, "monitor took every message")
         n_seen = len(seen)
-        wait(lambda: len(seen) >= n_seen + 2, "two more indices periods (bag flushed)")
+        wait(lambda: len(seen) >= n_seen + 2, "two more indices periods")
+        if sig == signal.SIGKILL:  # what the kill may cost is what was not flushed yet
+            wait(lambda: _flushed_steps(run_dir / "bag") >= n_sent, "every step flushed")
         proc.signal(sig)
         rc = proc.wait(120.0)
     finally:
