@@ -142,7 +142,7 @@ TOPICS: Tuple[Topic, ...] = (
           "one DiagnosticStatus per message: name = the node's fully qualified name, one "
           "key 'inputs_json' = its input counters as JSON ({node, rejected: {topic: {reason: "
           "n}}, rejected_total, dropped: {topic: n}}); published once, when the node "
-          "finishes (or is stopped); recorded, and merged into report.json by the monitor",
+          "finishes or fails; recorded, and merged into report.json by the monitor",
           "counts", "0 (not a step)", qos=RECORDS_QOS, in_loop=False),
     Topic(ENERGY_ACK, "std_msgs/msg/Header", "energy_monitor (sim mode)",
           "flow control of the lock-step: stamp = that of the newest plant/energy the monitor "

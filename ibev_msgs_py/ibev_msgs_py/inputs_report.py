@@ -1,8 +1,8 @@
 """The nodes' input counters on ``run/input_counts`` and their report fields (pure).
 
 Each loop node (profile, plant, estimator, controller) publishes one record, latched,
-when it finishes or is stopped: a ``DiagnosticStatus`` named after the node whose key
-:data:`RECORD_KEY` holds, as JSON::
+when it finishes or fails (a node stopped by a signal sends none): a ``DiagnosticStatus``
+named after the node whose key :data:`RECORD_KEY` holds, as JSON::
 
     {"node": "/plant", "rejected": {"control/command": {"nonfinite": 2}},
      "rejected_total": 2, "dropped": {"reference/speed": 1}, "stand_in": {}}

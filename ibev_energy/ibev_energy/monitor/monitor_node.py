@@ -13,6 +13,7 @@ shutdown are described in docs/ros_runtime.md.
 from __future__ import annotations
 
 import importlib
+import re
 import sys
 import time
 from dataclasses import dataclass
@@ -143,7 +144,7 @@ class MonitorNodeParams:
         _plain_name("report_name", self.report_name)
         _plain_name("progress_name", self.progress_name)
         for name in self.input_node_names():
-            if not name.replace("_", "a").isalnum() or name[0].isdigit():
+            if not re.fullmatch(r"[A-Za-z_][A-Za-z0-9_]*", name):
                 raise ValueError(f"input_nodes: {name!r} in {self.input_nodes!r} is not "
                                  "accepted; accepted: node names (letters, digits, '_'; not "
                                  "starting with a digit), comma-separated, in this node's "

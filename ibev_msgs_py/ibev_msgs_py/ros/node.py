@@ -86,7 +86,6 @@ class IbevNode(Node):
         #: :class:`~ibev_msgs_py.validate.InputGuard` of a node that validates its inputs
         self.inputs: Optional[InputGuard] = None
         self._pub_input_counts = None
-        self._input_counts_sent = False
         #: realtime: the gate that holds inputs until ``plant/start`` (:meth:`await_start`)
         self.start_gate: Optional[StartGate] = None
         self._start_hooks: List[Callable[[int], None]] = []
@@ -104,23 +103,17 @@ class IbevNode(Node):
         self._pub_input_counts = self.pub(DiagnosticArray, contract.INPUT_COUNTS)
         return self.inputs
 
-    def publish_input_counts(self) -> bool:
-        """Publish the input counters on ``run/input_counts`` (latched), once per node.
-
-        Called when the node finishes (or fails). A node stopped by a signal sends nothing:
-        the signal has shut its context down. Returns True if the record went out now.
-        """
-        if self._pub_input_counts is None or self._input_counts_sent:
-            return False
-        summary = self.input_summary()
+    def publish_input_counts(self) -> None:
+        """Publish the input counters on ``run/input_counts`` (latched); :meth:`finish`
+        calls it once. A node stopped by a signal sends nothing: the signal has shut its
+        context down."""
+        summary = self.input_summary() if self._pub_input_counts is not None else None
         if summary is None:
-            return False
+            return
         try:
             self._pub_input_counts.publish(convert.input_counts_to_msg(summary))
         except Exception:  # noqa: BLE001 - the context may be shutting down
-            return False
-        self._input_counts_sent = True
-        return True
+            pass
 
     def input_summary(self) -> Optional[Dict[str, Any]]:
         """``{"node", "rejected", "rejected_total"}`` of ``self.inputs`` (None without one).
