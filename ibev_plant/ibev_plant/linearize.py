@@ -16,7 +16,6 @@ import math
 from typing import List, Optional, Tuple
 
 import numpy as np
-from scipy.optimize import fsolve
 
 from ibev_msgs_py.linear_model import LinearModel
 
@@ -27,6 +26,44 @@ from .params import PlantParams
 
 def _kernel_f(model: PlantModel, x: np.ndarray, u: float, grade: float = 0.0) -> np.ndarray:
     return model.derivatives(0.0, x, u, model.p, grade_frac=grade)
+
+
+def _newton(resid, z0: np.ndarray, tol: float = 1e-10,
+            max_iter: int = 60) -> Tuple[np.ndarray, np.ndarray]:
+    """Damped Newton on a small square system with a central-difference Jacobian.
+
+    numpy only: scipy.optimize costs a third of a second to import, more than the solve.
+    Returns (z, resid(z)); the caller judges the residual.
+    """
+    z = np.array(z0, dtype=float)
+    r = resid(z)
+    n = z.size
+    for _ in range(max_iter):
+        if np.max(np.abs(r)) < tol:
+            break
+        jac = np.empty((n, n))
+        for j in range(n):
+            h = 1e-7 * max(abs(z[j]), 1e-3)
+            zp = z.copy()
+            zm = z.copy()
+            zp[j] += h
+            zm[j] -= h
+            jac[:, j] = (resid(zp) - resid(zm)) / (2.0 * h)
+        try:
+            dz = np.linalg.solve(jac, -r)
+        except np.linalg.LinAlgError:
+            break
+        step = 1.0
+        while True:  # halve the step until the residual shrinks (or the step is negligible)
+            z_new = z + step * dz
+            r_new = resid(z_new)
+            if np.linalg.norm(r_new) < np.linalg.norm(r) or step < 1e-6:
+                break
+            step *= 0.5
+        if not np.linalg.norm(r_new) < np.linalg.norm(r):
+            break  # no progress: at the rounding floor
+        z, r = z_new, r_new
+    return z, r
 
 
 def operating_point(model: PlantModel, speed_kmh: float = 60.0) -> Tuple[np.ndarray, float]:
@@ -72,14 +109,11 @@ def operating_point(model: PlantModel, speed_kmh: float = 60.0) -> Tuple[np.ndar
         return f[eqs]
 
     z0 = np.concatenate([[u_guess], x[unknown]])
-    z, info, ier, msg = fsolve(resid, z0, full_output=True, xtol=1e-12)
-    for _ in range(3):  # polish (fsolve may stop on progress with a tiny residual)
-        if np.max(np.abs(resid(z))) < 1e-9:
-            break
-        z, info, ier, msg = fsolve(resid, z, full_output=True, xtol=1e-12)
-    if not np.max(np.abs(resid(z))) < 1e-7:
-        raise RuntimeError(f"operating_point({model.name}, {speed_kmh} km/h) did not converge: "
-                           f"{msg}")
+    z, r = _newton(resid, z0)
+    if not np.max(np.abs(r)) < 1e-7:
+        raise RuntimeError(f"operating_point({model.name}, {speed_kmh} km/h): no steady cruise "
+                           f"found (largest residual {np.max(np.abs(r)):.3g}, accepted: < 1e-7); "
+                           "the model may not hold this speed")
     x[unknown] = z[1:]
     u = float(z[0])
     if not (0.0 < u <= 1.0):

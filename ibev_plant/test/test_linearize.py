@@ -10,8 +10,8 @@ from ibev_msgs_py import procs
 
 from ibev_plant import kernels as K
 from ibev_plant.cli import main
-from ibev_plant.linearize import linearize, paper_matrices
-from ibev_plant.models import MODEL_NAMES, make_model
+from ibev_plant.linearize import _newton, linearize, operating_point, paper_matrices
+from ibev_plant.models import MODEL_NAMES, PURE_INTEGRATORS, make_model
 
 
 def _roll_slope(params, v):
@@ -133,6 +133,32 @@ def test_paper_torque_twin_uses_torque_row():
 def test_operating_point_bad_speed():
     with pytest.raises(ValueError, match=r"speed_kmh = -5\.0; accepted: \(0, 200\] km/h"):
         linearize("IMK-1", speed_kmh=-5.0)
+
+
+@pytest.mark.parametrize("name", MODEL_NAMES)
+@pytest.mark.parametrize("speed_kmh", [5.0, 60.0, 90.0])
+def test_operating_point_is_a_steady_state(name, speed_kmh):
+    model = make_model(name)
+    x_op, u_op = operating_point(model, speed_kmh)
+    f = model.derivatives(0.0, x_op, u_op, model.p, grade_frac=0.0)
+    moving = [i for i, s in enumerate(model.state_names) if s not in PURE_INTEGRATORS]
+    assert np.max(np.abs(f[moving])) < 1e-7
+    assert x_op[K.S.OMEGA_M] == pytest.approx(speed_kmh / 3.6 * model.motor_speed_per_vehicle_speed())
+    assert 0.0 < u_op <= 1.0
+
+
+def test_operating_point_out_of_reach_is_refused_with_the_speed():
+    with pytest.raises(RuntimeError, match=r"IMK-1, 150\.0 km/h\): no steady cruise found"):
+        operating_point(make_model("IMK-1"), 150.0)
+
+
+def test_newton_solves_a_coupled_system_and_reports_a_root_that_does_not_exist():
+    z, r = _newton(lambda z: np.array([z[0] ** 2 + z[1] - 3.0, z[0] - z[1] + 1.0]),
+                   np.array([5.0, -5.0]))
+    np.testing.assert_allclose(z, [1.0, 2.0], rtol=1e-12)
+    assert np.max(np.abs(r)) < 1e-10
+    _, r = _newton(lambda z: np.array([z[0] ** 2 + 1.0]), np.array([0.3]))  # no real root
+    assert not np.max(np.abs(r)) < 1e-7
 
 
 def test_smk2_jacobian_equals_closed_form():
