@@ -7,9 +7,10 @@ through both versions of that path in one process, side by side:
 
 * ``old``: ``BagRecorder(direct=False)`` (rosbags ``Writer.write``), the rosbags typestore
   decoder (``bag.deserialize``) and ``RunMonitor.feed`` (``validate.decode`` inside), as
-  the node did before ``cdr_fast``;
-* ``new``: ``BagRecorder`` appending to the mcap chunk directly, ``cdr_fast.FastDecoder``
-  and ``RunMonitor.feed_decoded`` (declined messages the old way), as the node does now.
+  the node did before its decoder from the bytes;
+* ``new``: ``BagRecorder`` appending to the mcap chunk directly, ``wire.WireDecoder``
+  (``strict=False``) and ``RunMonitor.feed_raw`` (declined messages the old way), as the
+  node does now.
 
 Both flush the bag's chunk every ``--flush-every`` messages (the node's 1 s flush timer:
 about 1000 messages at 100 Hz) and use the source's log times, so both bags must hold
@@ -43,9 +44,10 @@ from pathlib import Path
 from typing import List, Tuple
 
 from ibev_energy.monitor import bag as bagio
-from ibev_msgs_py.cdr_fast import FastDecoder
 from ibev_energy.monitor.monitor_core import MonitorConfig, RunMonitor
 from ibev_msgs_py import contract, convert
+from ibev_msgs_py.validate import Rejected
+from ibev_msgs_py.wire import WireDecoder
 
 Msg = Tuple[str, str, str, bytes, int]  # contract name, bag topic, msgtype, raw, log time
 CHECK_END = (contract.COMMAND, contract.PLANT_ENERGY, contract.PROFILE_END)
@@ -123,8 +125,8 @@ def run_old(msgs: List[Msg], meta, path: Path, flush_every: int):
 
 
 def run_new(msgs: List[Msg], meta, path: Path, flush_every: int):
-    """The callback as it is: direct chunk append, FastDecoder, feed_decoded."""
-    rec, core, fast = _recorder(path, direct=True), _core(meta), FastDecoder()
+    """The callback as it is: direct chunk append, WireDecoder, feed_raw."""
+    rec, core, fast = _recorder(path, direct=True), _core(meta), WireDecoder(strict=False)
     acks = 0
     t0 = time.perf_counter()
     for i, (name, topic, msgtype, raw, log_ns) in enumerate(msgs):
@@ -163,9 +165,16 @@ def components(msgs: List[Msg], meta, tmp: Path):
     ref = [o if name == contract.PROFILE_END else None for (name, *_), o in zip(msgs, objs)]
     del objs, core  # 15 objects per message alive would slow the collector below
     gc.collect()
-    fast = FastDecoder()
+    fast = WireDecoder(strict=False)
+
+    def decode(name, raw):
+        try:
+            return fast.decode(name, raw)
+        except Rejected:
+            return None  # fed the reference way below: the same rejection
+
     t0 = time.perf_counter()
-    dec = [fast.decode(name, raw) for name, _, _, raw, _ in msgs]
+    dec = [decode(name, raw) for name, _, _, raw, _ in msgs]
     out["decode_new"] = (time.perf_counter() - t0) / n * 1e6
     core = _core(meta)
     t0 = time.perf_counter()

@@ -120,28 +120,39 @@ def test_use_sim_time_is_refused_at_start_not_a_silent_hang(ros_env, node, tmp_p
     assert time.monotonic() - t0 < 120.0  # a process start on a busy machine, not a timeout
 
 
-def test_light_subscription_reads_bytes_and_falls_back_to_rclpy():
-    """``IbevNode.sub(..., light=True)``: the callback gets a light message read from the
-    bytes (values equal to rclpy's), and rclpy's own message for bytes the reader declines."""
+def test_input_subscription_checks_the_bytes_and_falls_back_to_rclpy(ctx):
+    """``IbevNode.sub_input``: the callback gets ``validate.decode``'s ``(stamp_ns,
+    values)``, read from the bytes or, for bytes the fast reader declines, from rclpy's
+    message; a rejected message is counted and never reaches the callback."""
     from rclpy.serialization import serialize_message
     from sensor_msgs.msg import JointState
 
-    from ibev_msgs_py import cdr
-    from ibev_msgs_py.ros.node import _light_reader
+    from ibev_msgs_py import validate
 
-    got = []
-    on_raw = _light_reader(JointState, "sensor_msgs/msg/JointState", got.append)
-    msg = JointState(name=["motor", "wheel"], position=[1.5, math.nan], velocity=[2.0, 3.0])
-    msg.header.stamp.sec, msg.header.stamp.nanosec = 12, 345
-    raw = serialize_message(msg)
-    on_raw(raw)
-    on_raw(raw + bytes(16))  # more tail than Fast-CDR leaves: declined, rclpy reads it
-    light, fallback = got
-    assert isinstance(light, cdr.JointState) and isinstance(fallback, JointState)
-    for m in (light, fallback):
-        assert (m.header.stamp.sec, m.header.stamp.nanosec) == (12, 345)
-        assert list(m.name) == ["motor", "wheel"] and list(m.velocity) == [2.0, 3.0]
-        assert m.position[0] == 1.5 and math.isnan(m.position[1]) and len(m.effort) == 0
+    node = IbevNode("reader", context=ctx)
+    try:
+        node.make_input_guard(10_000_000)
+        got = []
+        sub = node.sub_input(JointState, contract.JOINT_STATES, lambda *a: got.append(a))
+        msg = JointState(name=["motor", "wheel"], position=[1.5, math.nan],
+                         velocity=[2.0, 3.0])
+        msg.header.stamp.sec, msg.header.stamp.nanosec = 12, 345
+        raw = serialize_message(msg)
+        sub.callback(raw)
+        sub.callback(raw + bytes(16))  # more tail than Fast-CDR leaves: declined, rclpy reads it
+        ref = validate.decode(contract.JOINT_STATES, msg)
+        assert len(got) == 2
+        for stamp, vals in got:
+            assert stamp == ref[0] == 12 * 10 ** 9 + 345
+            assert list(vals) == list(ref[1]) and vals["motor_omega_radps"] == 2.0
+            assert vals["motor_angle_rad"] == 1.5 and math.isnan(vals["wheel_angle_rad"])
+        msg.velocity = [math.nan, 3.0]  # the motor speed is the measured output: required
+        sub.callback(serialize_message(msg))
+        sub.callback(serialize_message(msg) + bytes(16))
+        assert len(got) == 2
+        assert node.inputs.counts() == {contract.JOINT_STATES: {"nonfinite": 2}}
+    finally:
+        node.destroy_node()
 
 
 @pytest.mark.parametrize("hang", [True, False])

@@ -57,7 +57,7 @@ from std_msgs.msg import Header
 
 from ibev_msgs_py import catalogue, contract, convert
 from ibev_msgs_py.linear_model import LinearModel
-from ibev_msgs_py.validate import Rejected, applied_duty_of, decode, select_labels
+from ibev_msgs_py.validate import Rejected, applied_duty_of, select_labels
 from ibev_msgs_py.ros import (IbevNode, TIME_MODES, matched_pubs, matched_subs, node_main,
                               param, read_linear_model, validate_fields)
 from ibev_controller.lqi import STANDSTILL_MPS
@@ -252,14 +252,13 @@ class ControllerNode(IbevNode):
         self._ref_wait_s: Optional[float] = None
         self.state_timed_out = False
         self.state_timeouts = 0
-        self.sub_state = self.sub(JointState, p.state_topic, self._on_state, light=True)
-        self.sub_ref = self.sub(TwistStamped, contract.SPEED_REFERENCE, self._on_reference,
-                                light=True)
+        self.sub_state = self.sub_input(JointState, p.state_topic, self._on_state)
+        self.sub_ref = self.sub_input(TwistStamped, contract.SPEED_REFERENCE,
+                                      self._on_reference)
         self.sub(Header, contract.PROFILE_END, self._on_end)
         self.sub_motor = None
         if self.applied:
-            self.sub_motor = self.sub(Vector3Stamped, contract.MOTOR, self._on_motor,
-                                      light=True)
+            self.sub_motor = self.sub_input(Vector3Stamped, contract.MOTOR, self._on_motor)
         self.pub_cmd = None
         self.armed = False
         checks = [(f"a publisher of {p.state_topic}", matched_pubs(self.sub_state, 1)),
@@ -338,10 +337,9 @@ class ControllerNode(IbevNode):
         horizon = consumed + 1 if self.params.time_mode == "sim" else None
         self.inputs.step(topic, stamp, consumed_k=consumed, horizon_k=horizon)
 
-    def _on_state(self, msg: JointState) -> None:
+    def _on_state(self, stamp: int, vals: Dict[str, float]) -> None:
         topic = self.params.state_topic
         try:
-            stamp, vals = decode(topic, msg)
             x_hat = select_labels(vals, self.labels, topic)  # float64, bit-exact
             self._check_stamp(topic, stamp)
         except Rejected as rej:
@@ -352,9 +350,8 @@ class ControllerNode(IbevNode):
         self.inputs.bound(topic, self.states, stamp, self.params.max_pending_steps)
         self._try(stamp)
 
-    def _on_reference(self, msg: TwistStamped) -> None:
+    def _on_reference(self, stamp: int, vals: Dict[str, float]) -> None:
         try:
-            stamp, vals = decode(contract.SPEED_REFERENCE, msg)
             self._check_stamp(contract.SPEED_REFERENCE, stamp)
         except Rejected as rej:
             self.inputs.reject(contract.SPEED_REFERENCE, rej)
@@ -370,10 +367,9 @@ class ControllerNode(IbevNode):
             out["stand_in"] = {contract.MOTOR: self.stand_ins}
         return out
 
-    def _on_motor(self, msg: Vector3Stamped) -> None:
+    def _on_motor(self, stamp: int, vals: Dict[str, float]) -> None:
         """``plant/motor`` (lqi_ff): the duty the drive applied over [t_{k-1}, t_k]."""
         try:
-            stamp, vals = decode(contract.MOTOR, msg)
             u_a = applied_duty_of(vals, self.params.k_c)
             self._check_stamp(contract.MOTOR, stamp)
         except Rejected as rej:

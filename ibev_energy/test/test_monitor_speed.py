@@ -1,11 +1,11 @@
-"""The energy monitor node with and without the one-pass decoder: the same report.
+"""The energy monitor node with and without the decoder from the bytes: the same report.
 
 A live ``EnergyMonitor`` (own context and ROS domain, LOCALHOST) takes the synthetic
 run with bad messages mixed in (NaN, range, unknown joint, duplicate, off-grid) and one
 big-endian ``plant/state`` published as raw bytes, once with ``fast_decode`` true and once
 false (every message through rosbags + ``validate.decode``). Both reports must be equal
 (but for ``wall_s``), both bags must hold the same bytes, and the fast decoder must have
-declined exactly the messages its reference rejects in decoding and the big-endian one. The player waits until the monitor took each message (no sleeps).
+declined the big-endian message only (it rejects the bad values itself, as the reference). The player waits until the monitor took each message (no sleeps).
 """
 
 import json
@@ -127,10 +127,8 @@ def test_fast_decode_gives_the_reference_report_and_bag(tmp_path):
         contract.JOINT_STATES: {"unknown_joint": 1}, contract.MOTOR: {"nonfinite": 1},
         contract.VEHICLE_SPEED: {"duplicate": 1}}
     assert rep["messages"][contract.PLANT_STATE] == spec.n_steps  # the big-endian one too
-    # declined: the decode rejections and the big-endian message (the duplicate and the
-    # off-grid stamp are decoded fast and rejected by the core; reference/end is never
-    # offered to the fast decoder)
-    assert fast[1] == {contract.MOTOR: 1, contract.JOINT_STATES: 1, contract.BATTERY: 1,
-                       contract.PLANT_STATE: 1}
+    # declined: the big-endian message only (the bad values are rejected from the bytes,
+    # the duplicate and the off-grid stamp by the core; reference/end is never offered)
+    assert fast[1] == {contract.PLANT_STATE: 1}
     # ten loop topics a step, reference/end and plant/start once, five extra messages
     assert fast[2] == ref[2] and len(fast[2]) == spec.n_steps * 10 + 2 + 5

@@ -68,7 +68,7 @@ from std_msgs.msg import Header
 
 from ibev_msgs_py import catalogue, contract, convert
 from ibev_msgs_py.linear_model import LinearModel
-from ibev_msgs_py.validate import Rejected, applied_duty_of, decode, motor_output, select_labels
+from ibev_msgs_py.validate import Rejected, applied_duty_of, motor_output, select_labels
 from ibev_msgs_py.ros import (IbevNode, TIME_MODES, matched_pubs, matched_subs, node_main,
                               param, read_linear_model, validate_fields)
 
@@ -213,13 +213,13 @@ class EstimatorNode(IbevNode):
         self._est_msg = None  # the estimate message, refilled every step
         self.sub_cmd = None
         if not self.applied:  # applied-input kinds predict with plant/motor, not the command
-            self.sub_cmd = self.sub(Vector3Stamped, contract.COMMAND, self._on_command,
-                                    light=True)
+            self.sub_cmd = self.sub_input(Vector3Stamped, contract.COMMAND, self._on_command,
+                                          rejected=self._on_bad_command)
         self.sub(Header, contract.PROFILE_END, self._on_end)
         self.sub_state = None
         if p.x0_source == "plant_state":
-            self.sub_state = self.sub(JointState, contract.PLANT_STATE, self._on_state,
-                                      light=True)
+            self.sub_state = self.sub_input(JointState, contract.PLANT_STATE, self._on_state,
+                                            rejected=self._on_bad_state)
         else:
             x0 = self.x_op.copy() if p.x0_source == "x_op" else np.zeros(len(self.labels))
             self.core = self.core_factory(x0)
@@ -232,8 +232,8 @@ class EstimatorNode(IbevNode):
     def _arm(self) -> None:
         # the plant waits for these subscriptions: the estimate's subscribers are matched now
         if self.applied:
-            self.sub(Vector3Stamped, contract.MOTOR, self._on_motor, light=True)
-        self.sub(JointState, contract.JOINT_STATES, self._on_sample, light=True)
+            self.sub_input(Vector3Stamped, contract.MOTOR, self._on_motor)
+        self.sub_input(JointState, contract.JOINT_STATES, self._on_sample)
 
     def input_summary(self):
         out = super().input_summary()
@@ -248,11 +248,14 @@ class EstimatorNode(IbevNode):
         k = self.inputs.newest(topic)
         return -1 if k is None else k
 
-    def _on_state(self, msg: JointState) -> None:
+    def _on_bad_state(self, rej: Rejected) -> None:
+        if self.core is None:  # x0 only: once it is taken, plant/state is not read
+            self.inputs.reject(contract.PLANT_STATE, rej)
+
+    def _on_state(self, stamp: int, vals: Dict[str, float]) -> None:
         if self.core is not None:
             return
         try:
-            stamp, vals = decode(contract.PLANT_STATE, msg)
             x0 = select_labels(vals, self.labels, contract.PLANT_STATE)
             # sim: x0 is the state of step 0 (the first the plant publishes)
             self.inputs.step(contract.PLANT_STATE, stamp,
@@ -277,9 +280,17 @@ class EstimatorNode(IbevNode):
                 and self.last_stamp >= self.end_stamp:
             self.finish()
 
-    def _on_command(self, msg: Vector3Stamped) -> None:
+    def _on_command(self, stamp: int, vals: Dict[str, float]) -> None:
         p = self.params
-        stamp, u = self.inputs.take_duty(msg, p.u_min, p.u_max)  # a bad value: counted once
+        self._command(stamp, self.inputs.take_duty(vals, p.u_min, p.u_max))
+
+    def _on_bad_command(self, rej: Rejected) -> None:
+        self.inputs.reject(contract.COMMAND, rej)
+        self._command(rej.stamp_ns, None)
+
+    def _command(self, stamp: int, u: Optional[float]) -> None:
+        """A command stamped ``stamp`` whose duty ``u`` is None when it was rejected
+        (counted once already)."""
         # sim: command k-1 is used for step k; command k needs estimate k first.
         # realtime: the latest command wins; it answers a sample already taken
         if self._sim():
@@ -300,9 +311,8 @@ class EstimatorNode(IbevNode):
             self.inputs.bound(contract.COMMAND, self.cmds, stamp, self.params.max_pending_steps)
             self._drain()
 
-    def _on_sample(self, msg: JointState) -> None:
+    def _on_sample(self, stamp: int, vals: Dict[str, float]) -> None:
         try:
-            stamp, vals = decode(contract.JOINT_STATES, msg)
             y = motor_output(vals, self.field)
             if self._sim():  # step k_next is the only one the plant can have sent
                 self.inputs.step(contract.JOINT_STATES, stamp, consumed_k=self.k_next - 1,
@@ -337,10 +347,9 @@ class EstimatorNode(IbevNode):
             self.core.predict(self.u_latest, self.dt_s)
         self._correct_publish(stamp, y)
 
-    def _on_motor(self, msg: Vector3Stamped) -> None:
+    def _on_motor(self, stamp: int, vals: Dict[str, float]) -> None:
         """``plant/motor`` (applied-input kinds): the applied duty and current of a step."""
         try:
-            stamp, vals = decode(contract.MOTOR, msg)
             u_a = applied_duty_of(vals, self.params.k_c)
             if self._sim():  # as plant/joint_states: step k_next only
                 self.inputs.step(contract.MOTOR, stamp, consumed_k=self.k_next - 1,

@@ -1,14 +1,13 @@
-"""Validation of incoming contract messages for the loop nodes (pure: no rclpy).
+"""Validation of incoming contract messages (pure: no rclpy).
 
-Every subscriber callback of the profile, plant, estimator and controller nodes passes its
-message through this module before it touches any state: :func:`decode` checks the values
-(the energy monitor uses the same function, limits, reasons and :class:`BurstThrottle`,
-``ibev_energy.monitor.monitor_core``, so a message is good or bad alike for every subscriber), and :class:`InputGuard` checks the stamp against what this node has already
-received and consumed, counts every rejection per topic and reason, and logs one warning
-per burst. A rejected message changes nothing in the node.
-
-Messages are read by attribute (duck typing) through :mod:`ibev_msgs_py.convert`, so rclpy
-message objects and plain stand-ins work alike.
+Every subscriber of a loop topic (the profile, plant, estimator and controller nodes, the
+energy monitor and ``ibev-analyse``) checks each message by the rules here before it
+touches any state: :func:`values` checks the fields of a message (one rule per topic, one
+table of limits), :func:`decode` applies it to a message object, and
+:class:`ibev_msgs_py.wire.WireDecoder` to the received bytes; so a message is good or bad
+alike for every subscriber. :class:`InputGuard` checks the stamp against what a node has
+already received and consumed, counts every rejection per topic and reason, and logs one
+warning per burst. A rejected message changes nothing in the node.
 
 Reasons (:data:`REJECT_REASONS`, the monitor's vocabulary)
 ----------------------------------------------------------
@@ -76,7 +75,11 @@ OUTPUT_KEYS = {"velocity": "motor_omega_radps", "effort": "motor_torque_nm"}
 
 
 class Rejected(ValueError):
-    """A message that failed validation; ``reason`` is one of :data:`REJECT_REASONS`."""
+    """A message that failed validation; ``reason`` is one of :data:`REJECT_REASONS`.
+
+    ``stamp_ns`` is the rejected message's stamp when its values were checked
+    (:func:`values`; a node answers a step even with an invalid command), else None.
+    """
 
     def __init__(self, reason: str, detail: str):
         if reason not in REJECT_REASONS:
@@ -85,6 +88,7 @@ class Rejected(ValueError):
         super().__init__(f"{reason}: {detail}")
         self.reason = reason
         self.detail = detail
+        self.stamp_ns: Optional[int] = None
 
 
 # --------------------------------------------------------------------------- values
@@ -103,50 +107,297 @@ def check_value(value: Any, kind: str, name: str, allow_nan: bool = False) -> fl
     return v
 
 
-def _stamp(t: Any, topic: str, strict: bool = True) -> int:
-    if strict and not (0 <= int(t.nanosec) < convert.NS_PER_S):
-        raise Rejected("range", f"{topic}: stamp nanosec = {int(t.nanosec)}, accepted "
-                       f"0 .. {convert.NS_PER_S - 1}")
-    return convert.time_to_ns(t)
+# --------------------------------------------------------------------------- the rules
+# Every rule takes the message's fields (the layouts of :func:`values`), so rclpy, rosbags
+# and CDR bytes (:mod:`ibev_msgs_py.wire`) are checked by the same code. The common case
+# is one comparison per value (this runs for every message of every subscriber); a value
+# outside it goes through check_value, which gives the reason (or lets a NaN pass where
+# the contract allows it).
+_NS = convert.NS_PER_S
+_MOTOR = convert.MOTOR_JOINT
+_LIM = {k: (float(lo), float(hi)) for k, (lo, hi) in LIMITS.items()}
+_ANGLE_LO, _ANGLE_HI = _LIM["angle_rad"]
+_OMEGA_LO, _OMEGA_HI = _LIM["omega_radps"]
+_TORQUE_LO, _TORQUE_HI = _LIM["torque_nm"]
+_CURRENT_LO, _CURRENT_HI = _LIM["current_a"]
+_VOLTAGE_LO, _VOLTAGE_HI = _LIM["voltage_v"]
+_SOC_LO, _SOC_HI = _LIM["soc_frac"]
+_TEMP_LO, _TEMP_HI = _LIM["temp_c"]
+_CHARGE_LO, _CHARGE_HI = _LIM["charge_ah"]
+_DUTY_LO, _DUTY_HI = _LIM["duty"]
+_SPEED_LO, _SPEED_HI = _LIM["speed_mps"]
+_GRADE_LO, _GRADE_HI = _LIM["grade_frac"]
+_LABEL_LO, _LABEL_HI = _LIM["labelled"]
+#: What the joint-states rule derives from a names tuple (bounded: streams keep theirs).
+_NAMES_CACHE_SIZE = 64
+_JOINT_KEYS: Dict[Tuple[str, ...], Tuple[Tuple[str, str, str, str, bool], ...]] = {}
 
 
-def _unique(names: Sequence[str], topic: str) -> None:
-    seen = set()
-    for n in names:
-        if n in seen:
-            raise Rejected("unknown_joint", f"{topic}: name {n!r} appears twice")
-        seen.add(n)
+def _bad_nanosec(topic: str, nanosec: int) -> Rejected:
+    return Rejected("range", f"{topic}: stamp nanosec = {nanosec}, accepted 0 .. {_NS - 1}")
 
 
-def _labelled(msg: Any, topic: str, nan_ok_prefix: Tuple[str, ...] = (),
-              strict: bool = True) -> Tuple[int, Dict[str, float]]:
+def _unique(names: Tuple[str, ...], topic: str) -> None:
+    if len(set(names)) != len(names):
+        seen = set()
+        for n in names:
+            if n in seen:
+                raise Rejected("unknown_joint", f"{topic}: name {n!r} appears twice")
+            seen.add(n)
+
+
+def _joint_keys(names: Tuple[str, ...], topic: str):
+    """``(name, angle key, omega key, torque key, NaN speed allowed)`` per joint."""
+    keys = _JOINT_KEYS.get(names)
+    if keys is None:
+        for n in names:
+            if n not in KNOWN_JOINTS:
+                raise Rejected("unknown_joint",
+                               f"{topic}: joint {n!r}; known: {', '.join(KNOWN_JOINTS)}")
+        if len(_JOINT_KEYS) >= _NAMES_CACHE_SIZE:
+            _JOINT_KEYS.clear()
+        keys = _JOINT_KEYS[names] = tuple(
+            (n, f"{n}_angle_rad", f"{n}_omega_radps", f"{n}_torque_nm", n != _MOTOR)
+            for n in names)
+    return keys
+
+
+def _joint_field(topic: str, label: str, arr: Tuple[float, ...], n_j: int):
+    """A ``JointState`` field of the wrong length: NaN (not measured) if empty."""
+    if arr:
+        raise Rejected("length", f"{topic}: joint_states {label} has {len(arr)} entries for "
+                       f"{n_j} joints")
+    return (math.nan,) * n_j
+
+
+def _stamp_only(topic: str, f: Tuple[Any, ...], strict: bool):
+    sec, nsec = f
+    if strict and not 0 <= nsec < _NS:
+        raise _bad_nanosec(topic, nsec)
+    return sec * _NS + nsec, {}
+
+
+def _joint_states(topic: str, f: Tuple[Any, ...], strict: bool):
+    # the layout of convert.joint_states_from_msg (an empty field = not measured, NaN)
+    sec, nsec, names, pos, vel, eff = f
+    if strict and not 0 <= nsec < _NS:
+        raise _bad_nanosec(topic, nsec)
+    keys = _joint_keys(names, topic)
+    if strict:
+        _unique(names, topic)
+    n_j = len(names)
+    if len(pos) != n_j:
+        pos = _joint_field(topic, "position", pos, n_j)
+    if len(vel) != n_j:
+        vel = _joint_field(topic, "velocity", vel, n_j)
+    if len(eff) != n_j:
+        eff = _joint_field(topic, "effort", eff, n_j)
+    vals: Dict[str, float] = {}
+    for (n, ka, ko, kt, nan_ok), a, o, t in zip(keys, pos, vel, eff):
+        # NaN = not measured (contract); only the motor velocity (the output y) is required
+        if not _ANGLE_LO <= a <= _ANGLE_HI:
+            a = check_value(a, "angle_rad", f"{n}.position", True)
+        if not _OMEGA_LO <= o <= _OMEGA_HI:
+            o = check_value(o, "omega_radps", f"{n}.velocity", allow_nan=nan_ok)
+        if not _TORQUE_LO <= t <= _TORQUE_HI:
+            t = check_value(t, "torque_nm", f"{n}.effort", True)
+        vals[ka] = a
+        vals[ko] = o
+        vals[kt] = t
+    return sec * _NS + nsec, vals
+
+
+def _labelled(topic: str, f: Tuple[Any, ...], strict: bool):
     # the layout of convert.labelled_from_msg, read without numpy (this runs every step)
-    stamp = _stamp(msg.header.stamp, topic, strict)
-    names = [str(n) for n in msg.name]
-    values, variances = msg.position, msg.velocity
+    sec, nsec, names, values, variances, _ = f
+    if strict and not 0 <= nsec < _NS:
+        raise _bad_nanosec(topic, nsec)
     if len(values) != len(names):
         raise Rejected("length", f"{topic}: labelled vector has {len(names)} names but "
                        f"{len(values)} positions")
-    if len(variances) and len(variances) != len(names):
+    if variances and len(variances) != len(names):
         raise Rejected("length", f"{topic}: labelled vector has {len(names)} names but "
                        f"{len(variances)} variances")
     if strict:
         _unique(names, topic)
-    out: Dict[str, float] = {}
-    for n, p in zip(names, values):
-        nan_ok = bool(nan_ok_prefix) and n.startswith(nan_ok_prefix)
-        out[n] = check_value(p, "labelled", f"{topic}[{n}]", allow_nan=nan_ok)
-    for n, v in zip(names, variances):
-        check_value(v, "labelled", f"{topic} variance[{n}]")
-    return stamp, out
+    lo, hi = _LABEL_LO, _LABEL_HI
+    if values:
+        s = sum(values)  # finite only if every value is: then min and max decide
+        if not (s - s == 0.0 and lo <= min(values) and max(values) <= hi):
+            # the paper forms J* of plant/energy are NaN where undefined (J4 of the simple
+            # models)
+            nan_ok = "J" if topic == contract.PLANT_ENERGY else None
+            for n, p in zip(names, values):
+                if not lo <= p <= hi and not (p != p and nan_ok and n.startswith(nan_ok)):
+                    check_value(p, "labelled", f"{topic}[{n}]")  # raises: the reason
+    if variances:
+        s = sum(variances)
+        if not (s - s == 0.0 and lo <= min(variances) and max(variances) <= hi):
+            for n, v in zip(names, variances):
+                check_value(v, "labelled", f"{topic} variance[{n}]")
+    return sec * _NS + nsec, dict(zip(names, values))
+
+
+def _battery(topic: str, f: Tuple[Any, ...], strict: bool):
+    sec, nsec, voltage, temp, current, charge, soc = f
+    if strict and not 0 <= nsec < _NS:
+        raise _bad_nanosec(topic, nsec)
+    i_b = -current  # the ROS sign flipped to the paper sign (convert.battery_from_msg)
+    if not _VOLTAGE_LO <= voltage <= _VOLTAGE_HI:
+        check_value(voltage, "voltage_v", "voltage")
+    if not _CURRENT_LO <= i_b <= _CURRENT_HI:
+        check_value(i_b, "current_a", "current")
+    if not _SOC_LO <= soc <= _SOC_HI:
+        check_value(soc, "soc_frac", "percentage")
+    if not _TEMP_LO <= temp <= _TEMP_HI:
+        temp = check_value(temp, "temp_c", "temperature", allow_nan=True)
+    if not _CHARGE_LO <= charge <= _CHARGE_HI:
+        charge = check_value(charge, "charge_ah", "charge", allow_nan=True)
+    return sec * _NS + nsec, {"v_b_v": voltage, "i_b_a": i_b, "soc_frac": soc,
+                              "temp_c": temp, "charge_ah": charge}
+
+
+def _motor(topic: str, f: Tuple[Any, ...], strict: bool):
+    sec, nsec, i_m, v_m, v_b = f
+    if strict and not 0 <= nsec < _NS:
+        raise _bad_nanosec(topic, nsec)
+    if not (_CURRENT_LO <= i_m <= _CURRENT_HI and _VOLTAGE_LO <= v_m <= _VOLTAGE_HI
+            and _VOLTAGE_LO <= v_b <= _VOLTAGE_HI):
+        check_value(i_m, "current_a", "vector.x (i_m)")
+        check_value(v_m, "voltage_v", "vector.y (V_m)")
+        check_value(v_b, "voltage_v", "vector.z (V_b)")
+    return sec * _NS + nsec, {"i_m_a": i_m, "v_m_v": v_m, "v_b_v": v_b}
+
+
+def _command(topic: str, f: Tuple[Any, ...], strict: bool):
+    sec, nsec, u_c, u_unsat, x_i = f
+    if strict and not 0 <= nsec < _NS:
+        raise _bad_nanosec(topic, nsec)
+    if not (_DUTY_LO <= u_c <= _DUTY_HI and _LABEL_LO <= u_unsat <= _LABEL_HI
+            and _LABEL_LO <= x_i <= _LABEL_HI):
+        check_value(u_c, "duty", "vector.x (u_c)")
+        check_value(u_unsat, "labelled", "vector.y (unsaturated)")
+        check_value(x_i, "labelled", "vector.z (integrator)")
+    return sec * _NS + nsec, {"u_c": u_c, "u_unsat": u_unsat, "x_i": x_i}
+
+
+def _grade(topic: str, f: Tuple[Any, ...], strict: bool):
+    sec, nsec, g = f[0], f[1], f[2]
+    if strict and not 0 <= nsec < _NS:
+        raise _bad_nanosec(topic, nsec)
+    if not _GRADE_LO <= g <= _GRADE_HI:
+        check_value(g, "grade_frac", "vector.x (grade)")
+    return sec * _NS + nsec, {"grade_frac": g}
+
+
+def _speed(topic: str, f: Tuple[Any, ...], strict: bool):
+    sec, nsec, v = f
+    if strict and not 0 <= nsec < _NS:
+        raise _bad_nanosec(topic, nsec)
+    if not _SPEED_LO <= v <= _SPEED_HI:
+        check_value(v, "speed_mps", "twist.linear.x")
+    return sec * _NS + nsec, {"speed_mps": v}
+
+
+#: topic -> rule(topic, fields, strict) -> (stamp_ns, values)
+_RULES: Dict[str, Callable[[str, Tuple[Any, ...], bool], Tuple[int, Dict[str, float]]]] = {
+    contract.CLOCK: _stamp_only,
+    contract.PROFILE_END: _stamp_only,
+    contract.PLANT_START: _stamp_only,
+    contract.JOINT_STATES: _joint_states,
+    contract.BATTERY: _battery,
+    contract.MOTOR: _motor,
+    contract.VEHICLE_SPEED: _speed,
+    contract.SPEED_REFERENCE: _speed,
+    contract.GRADE_REFERENCE: _grade,
+    contract.COMMAND: _command,
+    contract.PLANT_ENERGY: _labelled,
+    contract.PLANT_STATE: _labelled,
+    contract.ESTIMATE: _labelled,
+}
+
+
+def _unknown(topic: str) -> KeyError:
+    return KeyError(f"decode: topic {topic!r} is not a contract input topic")
+
+
+def values(topic: str, fields: Tuple[Any, ...], strict: bool = True
+           ) -> Tuple[int, Dict[str, float]]:
+    """Check the fields of one contract message; ``(stamp_ns, values)`` as :func:`decode`.
+
+    ``fields`` by topic (what :class:`ibev_msgs_py.cdr.Reader` reads, and
+    :func:`fields_of` takes from a message object; sequences as tuples of float):
+
+    * ``clock``, ``reference/end``, ``plant/start``: ``(sec, nanosec)``;
+    * ``plant/joint_states`` and the labelled vectors (``plant/state``, ``plant/energy``,
+      ``estimator/state``): ``(sec, nanosec, name, position, velocity, effort)``;
+    * ``plant/battery``: ``(sec, nanosec, voltage, temperature, current, charge,
+      percentage)`` (the ROS sign of the current);
+    * the ``Vector3Stamped`` topics: ``(sec, nanosec, x, y, z)``;
+    * the ``TwistStamped`` topics: ``(sec, nanosec, twist.linear.x)``.
+
+    Raises
+    ------
+    Rejected
+        As :func:`decode`; its ``stamp_ns`` is the message's stamp.
+    KeyError
+        ``topic`` is not a contract input topic.
+    """
+    rule = _RULES.get(topic)
+    if rule is None:
+        raise _unknown(topic)
+    try:
+        return rule(topic, fields, strict)
+    except Rejected as rej:
+        rej.stamp_ns = fields[0] * _NS + fields[1]
+        raise
+
+
+def _floats(seq: Any) -> Tuple[float, ...]:
+    return tuple(map(float, seq))
+
+
+def _time(t: Any) -> Tuple[int, int]:
+    return int(t.sec), int(t.nanosec)
+
+
+def fields_of(topic: str, msg: Any) -> Tuple[Any, ...]:
+    """The fields :func:`values` checks, read by attribute from a message object (rclpy,
+    rosbags or a stand-in with the same attributes).
+
+    Raises
+    ------
+    KeyError
+        ``topic`` is not a contract input topic.
+    """
+    if topic not in _RULES:
+        raise _unknown(topic)
+    if topic == contract.CLOCK:
+        return _time(msg.clock)
+    if topic in (contract.PROFILE_END, contract.PLANT_START):
+        return _time(msg.stamp)
+    head = _time(msg.header.stamp)
+    rule = _RULES[topic]
+    if rule is _joint_states or rule is _labelled:
+        return head + (tuple(str(n) for n in msg.name), _floats(msg.position),
+                       _floats(msg.velocity), _floats(msg.effort))
+    if topic == contract.BATTERY:
+        return head + (float(msg.voltage), float(msg.temperature), float(msg.current),
+                       float(msg.charge), float(msg.percentage))
+    if rule is _speed:
+        return head + (float(msg.twist.linear.x),)
+    v = msg.vector
+    return head + (float(v.x), float(v.y), float(v.z))
 
 
 def decode(topic: str, msg: Any, strict: bool = True) -> Tuple[int, Dict[str, float]]:
     """Check one contract message's values and return ``(stamp_ns, values)``.
 
-    The one decoder of the project: the loop nodes call it as is, the energy monitor
-    (``ibev_energy.monitor.monitor_core.decode``, live and on a bag) with ``strict=False``. Stamps
-    are *not* checked against the step grid or the node's history here: that is
+    The one decoder of the project: :func:`values` of the message's fields. The loop
+    nodes and the energy monitor (``strict=False``, live and on a bag) read the bytes they
+    receive through :class:`ibev_msgs_py.wire.WireDecoder`, which applies the same rules
+    and comes here (through rclpy or rosbags) only for bytes it declines. Stamps are *not*
+    checked against the step grid or the node's history here: that is
     :meth:`InputGuard.step` (the monitor has its own step alignment).
 
     Parameters
@@ -178,78 +429,7 @@ def decode(topic: str, msg: Any, strict: bool = True) -> Tuple[int, Dict[str, fl
     KeyError
         ``topic`` is not a contract input topic.
     """
-    if topic == contract.CLOCK:
-        return _stamp(msg.clock, topic, strict), {}
-    if topic in (contract.PROFILE_END, contract.PLANT_START):
-        return _stamp(msg.stamp, topic, strict), {}
-    if topic == contract.JOINT_STATES:
-        stamp = _stamp(msg.header.stamp, topic, strict)
-        names = [str(n) for n in msg.name]
-        for n in names:
-            if n not in KNOWN_JOINTS:
-                raise Rejected("unknown_joint",
-                               f"{topic}: joint {n!r}; known: {', '.join(KNOWN_JOINTS)}")
-        if strict:
-            _unique(names, topic)
-        # the layout of convert.joint_states_from_msg (an empty field = not measured, NaN),
-        # read without numpy (this runs every step)
-        n_j = len(names)
-        fields = []
-        for label, arr in (("position", msg.position), ("velocity", msg.velocity),
-                           ("effort", msg.effort)):
-            if len(arr) not in (0, n_j):
-                raise Rejected("length", f"{topic}: joint_states {label} has {len(arr)} "
-                               f"entries for {n_j} joints")
-            fields.append(arr if len(arr) else [math.nan] * n_j)
-        pos, vel, eff = fields
-        vals: Dict[str, float] = {}
-        for i, n in enumerate(names):
-            # NaN = not measured (contract); only the motor velocity (the output y) is required
-            vals[f"{n}_angle_rad"] = check_value(pos[i], "angle_rad", f"{n}.position", True)
-            vals[f"{n}_omega_radps"] = check_value(vel[i], "omega_radps", f"{n}.velocity",
-                                                   allow_nan=(n != convert.MOTOR_JOINT))
-            vals[f"{n}_torque_nm"] = check_value(eff[i], "torque_nm", f"{n}.effort", True)
-        return stamp, vals
-    if topic == contract.BATTERY:
-        stamp = _stamp(msg.header.stamp, topic, strict)
-        b = convert.battery_from_msg(msg)  # flips the ROS sign to the paper sign
-        return stamp, {
-            "v_b_v": check_value(b.v_b_v, "voltage_v", "voltage"),
-            "i_b_a": check_value(b.i_b_a, "current_a", "current"),
-            "soc_frac": check_value(b.soc_frac, "soc_frac", "percentage"),
-            "temp_c": check_value(b.temp_c, "temp_c", "temperature", allow_nan=True),
-            "charge_ah": check_value(b.charge_ah, "charge_ah", "charge", allow_nan=True),
-        }
-    if topic == contract.MOTOR:
-        stamp = _stamp(msg.header.stamp, topic, strict)
-        _, i_m, v_m, v_b = convert.motor_from_msg(msg)
-        return stamp, {
-            "i_m_a": check_value(i_m, "current_a", "vector.x (i_m)"),
-            "v_m_v": check_value(v_m, "voltage_v", "vector.y (V_m)"),
-            "v_b_v": check_value(v_b, "voltage_v", "vector.z (V_b)"),
-        }
-    if topic in (contract.VEHICLE_SPEED, contract.SPEED_REFERENCE):
-        stamp = _stamp(msg.header.stamp, topic, strict)
-        _, v = convert.speed_from_msg(msg)
-        return stamp, {"speed_mps": check_value(v, "speed_mps", "twist.linear.x")}
-    if topic == contract.GRADE_REFERENCE:
-        stamp = _stamp(msg.header.stamp, topic, strict)
-        _, g = convert.grade_from_msg(msg)
-        return stamp, {"grade_frac": check_value(g, "grade_frac", "vector.x (grade)")}
-    if topic == contract.COMMAND:
-        stamp = _stamp(msg.header.stamp, topic, strict)
-        c = convert.command_from_msg(msg)
-        return stamp, {
-            "u_c": check_value(c.u_c, "duty", "vector.x (u_c)"),
-            "u_unsat": check_value(c.u_unsat, "labelled", "vector.y (unsaturated)"),
-            "x_i": check_value(c.x_i, "labelled", "vector.z (integrator)"),
-        }
-    if topic == contract.PLANT_ENERGY:
-        # the paper forms J* are NaN where undefined (J4 of the simple models)
-        return _labelled(msg, topic, nan_ok_prefix=("J",), strict=strict)
-    if topic in (contract.PLANT_STATE, contract.ESTIMATE):
-        return _labelled(msg, topic, strict=strict)
-    raise KeyError(f"decode: topic {topic!r} is not a contract input topic")
+    return values(topic, fields_of(topic, msg), strict)
 
 
 def stamp_of(topic: str, msg: Any) -> Optional[int]:
@@ -528,20 +708,16 @@ class InputGuard:
         self.origin_ns = origin
         return k
 
-    def take_duty(self, msg: Any, u_min: float, u_max: float) -> Tuple[int, Optional[float]]:
-        """Decode a ``control/command`` and check its duty against ``[u_min, u_max]``.
-
-        Returns ``(stamp_ns, u_c)``; ``u_c`` is None when the value is rejected (counted
-        and warned here, once). The stamp is returned either way: the caller checks it
-        against its lock-step position (an invalid command still answers its step).
-        """
-        stamp = convert.stamp_of(msg)
+    def take_duty(self, values: Mapping[str, float], u_min: float, u_max: float
+                  ) -> Optional[float]:
+        """The duty ``u_c`` of a decoded ``control/command`` if within ``[u_min, u_max]``;
+        None when it is not (then counted and warned here, once). The caller still checks
+        the stamp against its lock-step position (an invalid command answers its step)."""
         try:
-            stamp, vals = decode(contract.COMMAND, msg)
-            return stamp, check_duty(vals["u_c"], u_min, u_max)
+            return check_duty(values["u_c"], u_min, u_max)
         except Rejected as rej:
             self.reject(contract.COMMAND, rej)
-            return stamp, None
+            return None
 
     def take_end(self, msg: Any) -> Optional[int]:
         """Decode and check a ``reference/end`` message; its stamp (ns), or None when it is

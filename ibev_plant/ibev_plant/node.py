@@ -35,7 +35,7 @@ from sensor_msgs.msg import BatteryState, JointState
 from std_msgs.msg import Header
 
 from ibev_msgs_py import catalogue, contract, convert
-from ibev_msgs_py.validate import Rejected, decode
+from ibev_msgs_py.validate import Rejected
 from ibev_msgs_py.ros import (IbevNode, TIME_MODES, matched_pubs, matched_subs,
                               param, run_nodes, validate_fields)
 from ibev_plant.flow_control import FlowControl
@@ -279,10 +279,11 @@ class PlantNode(IbevNode):
             (contract.PLANT_STATE, JointState), (contract.PLANT_ENERGY, JointState),
             (contract.CLOCK, Clock))}
         self._energy_due: Optional[Any] = None  # plant/energy deferred behind the next step
-        self.sub_cmd = self.sub(Vector3Stamped, contract.COMMAND, self._on_command, light=True)
+        self.sub_cmd = self.sub_input(Vector3Stamped, contract.COMMAND, self._on_command,
+                                      rejected=self._on_bad_command)
         self.sub_end = self.sub(Header, contract.PROFILE_END, self._on_end)
-        self.sub_grade = (self.sub(Vector3Stamped, contract.GRADE_REFERENCE, self._on_grade,
-                                   light=True)
+        self.sub_grade = (self.sub_input(Vector3Stamped, contract.GRADE_REFERENCE,
+                                         self._on_grade)
                           if p.use_grade else None)
         self.sub_ack = (self.sub(Header, contract.ENERGY_ACK, self._on_ack)
                         if self.flow.on else None)
@@ -312,10 +313,9 @@ class PlantNode(IbevNode):
         if self.inputs.origin_ns is None and self.k >= 0:
             self.inputs.origin_ns = self.t0_ns  # realtime: the grid of the plant's samples
 
-    def _on_grade(self, msg: Vector3Stamped) -> None:
+    def _on_grade(self, stamp: int, vals: Dict[str, float]) -> None:
         self._guard_origin()
         try:
-            stamp, vals = decode(contract.GRADE_REFERENCE, msg)
             # grade k+1 cannot exist before the samples of step k+1 are out
             self.inputs.step(contract.GRADE_REFERENCE, stamp, consumed_k=self.k - 1,
                              horizon_k=self.k)
@@ -344,10 +344,20 @@ class PlantNode(IbevNode):
         """Commands rejected, any reason (the input guard's count)."""
         return int(sum(self.inputs.rejected.get(contract.COMMAND, {}).values()))
 
-    def _on_command(self, msg: Vector3Stamped) -> None:
+    def _on_command(self, stamp: int, vals: Dict[str, float]) -> None:
         p = self.params
         self._guard_origin()
-        stamp, u = self.inputs.take_duty(msg, p.u_min, p.u_max)  # a bad value: counted once
+        self._command(stamp, self.inputs.take_duty(vals, p.u_min, p.u_max))
+
+    def _on_bad_command(self, rej: Rejected) -> None:
+        self.inputs.reject(contract.COMMAND, rej)
+        self._guard_origin()
+        self._command(rej.stamp_ns, None)
+
+    def _command(self, stamp: int, u: Optional[float]) -> None:
+        """A command stamped ``stamp`` whose duty ``u`` is None when it was rejected
+        (counted once already)."""
+        p = self.params
         # only the answer to the current step k counts (the next cannot exist yet); an
         # invalid one answers it with the held command (the lock-step never stalls)
         # sim: steps before k are integrated; realtime: the latest command wins, whatever

@@ -33,7 +33,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any, Optional
+from typing import Any, Dict, Optional
 
 from geometry_msgs.msg import TwistStamped, Vector3Stamped
 from rosgraph_msgs.msg import Clock
@@ -41,7 +41,7 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Header
 
 from ibev_msgs_py import contract, convert
-from ibev_msgs_py.validate import Rejected, decode
+from ibev_msgs_py.validate import Rejected
 from ibev_msgs_py.ros import (IbevNode, TIME_MODES, matched_subs, node_main,
                               param, validate_fields)
 
@@ -147,9 +147,11 @@ class ProfileNode(IbevNode):
     def _arm(self) -> None:
         # subscribe to the trigger only now: the plant waits for this subscription
         if self.params.time_mode == "sim":
-            self.sub(Clock, contract.CLOCK, self._on_clock, light=True)
+            self.sub_input(Clock, contract.CLOCK, self._on_clock,
+                           rejected=lambda rej: self._rejected(contract.CLOCK, rej))
         else:
-            self.sub(JointState, contract.JOINT_STATES, self._on_sample, light=True)
+            self.sub_input(JointState, contract.JOINT_STATES, self._on_sample,
+                           rejected=lambda rej: self._rejected(contract.JOINT_STATES, rej))
 
     def _publish(self, k: int, stamp_ns: int) -> None:
         # one message per topic, refilled (publish serialises before it returns)
@@ -166,9 +168,8 @@ class ProfileNode(IbevNode):
         self.ignored += 1
         self.inputs.reject(topic, rej)  # counted; one warning per burst
 
-    def _on_clock(self, msg: Clock) -> None:
+    def _on_clock(self, t_ns: int, _vals: Dict[str, float]) -> None:
         try:
-            t_ns, _ = decode(contract.CLOCK, msg)
             # repeated, old, off the grid (rate_hz must match the plant's) or ahead of the
             # next step (the plant waits for this step's reference): never answer twice
             k = self.inputs.step(contract.CLOCK, t_ns, consumed_k=self.last_k,
@@ -180,9 +181,8 @@ class ProfileNode(IbevNode):
         if k == self.n_steps - 1:
             self.finish()
 
-    def _on_sample(self, msg: JointState) -> None:
+    def _on_sample(self, stamp: int, _vals: Dict[str, float]) -> None:
         try:
-            stamp, _ = decode(contract.JOINT_STATES, msg)
             k = self.inputs.step(contract.JOINT_STATES, stamp, consumed_k=self.last_k)
         except Rejected as rej:
             self._rejected(contract.JOINT_STATES, rej)

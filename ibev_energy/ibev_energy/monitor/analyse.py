@@ -30,9 +30,9 @@ from typing import Any, Dict, Optional, Sequence, Tuple
 
 from ibev_energy.monitor import bag as bagio
 from ibev_msgs_py import provenance
-from ibev_msgs_py.cdr_fast import FastDecoder
 from ibev_energy.monitor.monitor_core import MonitorConfig, RunMonitor
 from ibev_msgs_py import contract, convert, jsonio
+from ibev_msgs_py.wire import WireDecoder
 
 #: Scenario metadata keys stored in the bag and copied into the report.
 SCENARIO_KEYS = ("model", "design_model", "plant", "cycle", "estimator", "controller",
@@ -127,8 +127,8 @@ def analyse_bag(path, rate_hz: Optional[float] = None, origin: Optional[str] = N
     cfg = dataclasses.replace(monitor_config_from_meta(meta, rate_hz, origin, vehicle),
                               trace_points=int(max_points))
     mon = RunMonitor(cfg)
-    # the live monitor's one-pass decoder; what it declines goes the reference way
-    fast = FastDecoder()
+    # the live monitor's decoder; what it declines goes the reference way
+    fast = WireDecoder(strict=False)
     ns = meta.get("namespace")
     status: Dict[str, Any] = {}
     for name, msgtype, t_ns, raw in bagio.iter_contract_messages(path, ns, with_status=status):

@@ -361,10 +361,8 @@ class RunMonitor:
             return None
         if topic != contract.PROFILE_END and topic not in self.accepted:
             return None
-        if log_time_ns is not None and topic in self.accepted:
-            if self._t_first_ns is None:
-                self._t_first_ns = int(log_time_ns)
-            self._t_last_ns = int(log_time_ns)
+        if topic in self.accepted:
+            self._log_time(log_time_ns)
         try:
             stamp, values = decode(topic, msg)
             if topic == contract.PROFILE_END:
@@ -396,9 +394,9 @@ class RunMonitor:
 
     def feed_raw(self, topic: str, raw, msgtype: str, fast: Any = None,
                  log_time_ns: Optional[int] = None) -> Tuple[Optional[Rejected], Optional[int]]:
-        """:meth:`feed` for serialized bytes (live and from a bag): through ``fast`` (an
-        :class:`ibev_msgs_py.cdr_fast.FastDecoder`) where it gives a result, else decoded the
-        reference way (rosbags, then :func:`decode` in :meth:`feed`).
+        """:meth:`feed` for serialized bytes (live and from a bag): decoded by ``fast`` (an
+        :class:`ibev_msgs_py.wire.WireDecoder` with ``strict=False``), or the reference way
+        (rosbags, then :func:`decode` in :meth:`feed`) where it declines or is None.
 
         Returns
         -------
@@ -406,21 +404,32 @@ class RunMonitor:
         stamp_ns : int or None
             The message's stamp when it was accepted (None otherwise).
         """
-        got = (fast.decode(topic, raw) if fast is not None and topic in self.accepted
-               and fast.handles(topic) else None)
-        if got is not None:  # the one-pass decoder's result is decode()'s (cdr_fast)
-            rej = self.feed_decoded(topic, got[0], got[1], log_time_ns=log_time_ns)
-            return rej, (got[0] if rej is None else None)
+        if fast is not None and topic in self.accepted:
+            try:
+                got = fast.decode(topic, raw)
+            except Rejected as rej:
+                self._log_time(log_time_ns)
+                self._reject(topic, rej.reason)
+                return rej, None
+            if got is not None:
+                rej = self.feed_decoded(topic, got[0], got[1], log_time_ns=log_time_ns)
+                return rej, (got[0] if rej is None else None)
         from ibev_energy.monitor.bag import deserialize  # rosbags only where something declines
         msg = deserialize(raw, msgtype)
         rej = self.feed(topic, msg, log_time_ns=log_time_ns)
         return rej, (stamp_of(topic, msg) if rej is None else None)
 
+    def _log_time(self, log_time_ns: Optional[int]) -> None:
+        if log_time_ns is not None:
+            if self._t_first_ns is None:
+                self._t_first_ns = int(log_time_ns)
+            self._t_last_ns = int(log_time_ns)
+
     def feed_decoded(self, topic: str, stamp_ns: int, values: Dict[str, float],
                      log_time_ns: Optional[int] = None) -> Optional[Rejected]:
         """:meth:`feed` for a loop message already decoded: ``(stamp_ns, values)`` must be
-        what :func:`decode` returns for it (the monitor node's one-pass decoder,
-        :class:`ibev_msgs_py.cdr_fast.FastDecoder`, gives exactly that or declines).
+        what :func:`decode` returns for it (:class:`ibev_msgs_py.wire.WireDecoder` gives
+        exactly that).
 
         Raises
         ------
@@ -430,10 +439,7 @@ class RunMonitor:
         if topic not in self.accepted:
             raise KeyError(f"feed_decoded: {topic!r} is not a loop topic; accepted: "
                            f"{', '.join(self.accepted)}")
-        if log_time_ns is not None:
-            if self._t_first_ns is None:
-                self._t_first_ns = int(log_time_ns)
-            self._t_last_ns = int(log_time_ns)
+        self._log_time(log_time_ns)
         return self._file(topic, stamp_ns, values)
 
     def _file(self, topic: str, stamp: int, values: Dict[str, float]) -> Optional[Rejected]:

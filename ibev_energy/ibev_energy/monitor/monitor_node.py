@@ -3,7 +3,7 @@
 Thin: parameters -> :class:`MonitorNodeParams`; every contract loop topic and
 ``reference/end`` is subscribed raw, written verbatim into the bag
 (:class:`ibev_energy.monitor.bag.BagRecorder`) and decoded
-(:class:`ibev_msgs_py.cdr_fast.FastDecoder`) for the pure core
+(:class:`ibev_msgs_py.wire.WireDecoder`) for the pure core
 (:class:`ibev_energy.monitor.monitor_core.RunMonitor`) that ``ibev-analyse`` replays the bag
 through, so the bag alone reproduces the report. Flow control (``energy/ack``), the end of a
 run (every topic at its last step, or :data:`END_GRACE_S`), the time master gone, and
@@ -26,9 +26,9 @@ from rclpy.serialization import serialize_message
 from std_msgs.msg import Header
 
 from ibev_energy.monitor import bag as bagio
-from ibev_msgs_py.cdr_fast import FastDecoder
 from ibev_energy.monitor.monitor_core import BurstThrottle, MonitorConfig, RunMonitor
 from ibev_msgs_py import contract, convert, provenance
+from ibev_msgs_py.wire import WireDecoder
 from ibev_msgs_py.jsonio import write_json_atomic
 from ibev_msgs_py.ros import (IbevNode, TIME_MODES, param, qos_profile, run_nodes, topic_qos,
                               validate_fields)
@@ -121,7 +121,7 @@ class MonitorNodeParams:
                                   "ack_window_steps", lo=1,
                                   hi=contract.LOOP_QOS.depth - 1, read_only=True)
     fast_decode: bool = param(True, "decode the loop topics' CDR in one pass "
-                              "(ibev_msgs_py.cdr_fast; same values and rejections); false: "
+                              "(ibev_msgs_py.wire; same values and rejections); false: "
                               "rosbags decoder + validate.decode for every message",
                               read_only=True)
     input_nodes: str = param("", "comma-separated names of the nodes (in this node's "
@@ -220,8 +220,9 @@ class EnergyMonitor(IbevNode):
                                              trace_points=0,  # plots come from the bag
                                              vehicle=vehicle, input_nodes=input_nodes))
         self.throttle = BurstThrottle(p.warn_quiet_s)
-        #: one-pass CDR decoder of the loop topics (None: every message the reference way)
-        self.fast: Optional[FastDecoder] = FastDecoder() if p.fast_decode else None
+        #: the loop topics' decoder from the bytes, the monitor's (lenient) rules (None:
+        #: every message the reference way)
+        self.fast: Optional[WireDecoder] = WireDecoder(strict=False) if p.fast_decode else None
         meta = dict(scenario, rate_hz=float(p.rate_hz), time_mode=p.time_mode,
                     origin_ns=origin, window_steps=window, namespace=namespace,
                     node=self.get_fully_qualified_name(), vehicle_path=vehicle,

@@ -18,13 +18,14 @@ try:
 except ImportError:  # pragma: no cover - every rclpy of Jazzy has it
     _RCLError = RuntimeError
 
-from ibev_msgs_py import cdr, contract, convert
+from ibev_msgs_py import contract, convert
 from ibev_msgs_py.errors import ConfigError, _file_error_types, config_file_error
 from ibev_msgs_py.linear_model import LinearModel
 from ibev_msgs_py.ros.params import declare_dataclass
 from ibev_msgs_py.ros.qos import topic_qos
 from ibev_msgs_py.start_gate import StartGate
 from ibev_msgs_py.validate import InputGuard, Rejected, decode
+from ibev_msgs_py.wire import WireDecoder
 
 #: Weak reference to the node whose constructor runs (set by ``IbevNode.__init__``, read by
 #: :func:`run_nodes` to destroy a node whose construction failed).
@@ -85,6 +86,7 @@ class IbevNode(Node):
         self.shutdown_errors = 0
         #: :class:`~ibev_msgs_py.validate.InputGuard` of a node that validates its inputs
         self.inputs: Optional[InputGuard] = None
+        self._wire: Optional[WireDecoder] = None  # the input topics' decoder (sub_input)
         self._pub_input_counts = None
         #: realtime: the gate that holds inputs until ``plant/start`` (:meth:`await_start`)
         self.start_gate: Optional[StartGate] = None
@@ -217,25 +219,41 @@ class IbevNode(Node):
         """``callback`` behind the start gate (unchanged when there is none)."""
         return callback if self.start_gate is None else self.start_gate.wrap(callback)
 
-    def sub(self, msg_type, name: str, callback: Callable[[Any], None], raw: bool = False,
-            light: bool = False):
+    def sub(self, msg_type, name: str, callback: Callable[[Any], None], raw: bool = False):
         """Subscription on contract topic ``name``; an exception in ``callback`` fails the node.
 
-        ``raw=True``: ``callback`` gets the serialized bytes. ``light=True`` (for callbacks
-        that only read the message, as the loop nodes' inputs): for the types
-        :mod:`ibev_msgs_py.cdr` reads (clock, joint states, stamped vectors and twists) the
-        subscription is raw and ``callback`` gets a light message read from the bytes (same
-        attributes, values bit-exact, ~5x cheaper than rclpy's conversion); bytes it
-        declines are deserialized by rclpy as before. A light message is not a rosidl
-        message: it cannot be published or copied as one.
+        ``raw=True``: ``callback`` gets the serialized bytes.
         """
-        if light and not raw:
-            msgtype = _type_name(msg_type)
-            if msgtype in cdr.LIGHT:
-                callback = _light_reader(msg_type, msgtype, callback)
-                raw = True
         return self.create_subscription(msg_type, name, self.guard(self.gated(callback)),
                                         topic_qos(name), raw=raw)
+
+    def sub_input(self, msg_type, name: str, callback: Callable[[int, Dict[str, float]], None],
+                  rejected: Optional[Callable[[Rejected], None]] = None):
+        """Subscription on the loop topic ``name`` whose ``callback`` gets the message
+        checked: ``callback(stamp_ns, values)`` as :func:`ibev_msgs_py.validate.decode`
+        (the nodes' rules) returns them.
+
+        The bytes are read by this node's :class:`ibev_msgs_py.wire.WireDecoder`; those it
+        declines are deserialized by rclpy and go through ``validate.decode``. A rejected
+        message never reaches ``callback``: it goes to ``rejected(rej)`` if given, else
+        it is counted (``self.inputs.reject``, one warning per burst).
+        """
+        if self._wire is None:
+            self._wire = WireDecoder(strict=True)
+        wire = self._wire.decode
+        on_rejected = rejected or (lambda rej: self.inputs.reject(name, rej))
+
+        def on_raw(data) -> None:
+            try:
+                got = wire(name, data)
+                if got is None:
+                    got = decode(name, deserialize_message(data, msg_type))
+            except Rejected as rej:
+                on_rejected(rej)
+                return
+            callback(*got)
+
+        return self.sub(msg_type, name, on_raw, raw=True)
 
     def guard(self, callback: Callable[..., None]) -> Callable[..., None]:
         """Wrap ``callback`` so that an exception ends the node with the error logged.
@@ -343,23 +361,3 @@ def read_linear_model(node: IbevNode, name: str = "linear_model_path") -> Linear
     """
     with node.config_file(name, LINEAR_MODEL_ACCEPTED) as path:
         return LinearModel.load(path, label=name)
-
-
-def _type_name(msg_type) -> str:
-    """``"sensor_msgs/msg/JointState"`` of a rosidl message class."""
-    return f"{msg_type.__module__.split('.')[0]}/msg/{msg_type.__name__}"
-
-
-def _light_reader(msg_type, msgtype: str, callback: Callable[[Any], None]):
-    """Raw-bytes callback: a light message (:func:`ibev_msgs_py.cdr.read`) to ``callback``,
-    or rclpy's own message where the fast reader declines the bytes."""
-    read, decline = cdr.read, cdr.Decline
-
-    def on_raw(data) -> None:
-        try:
-            msg = read(data, msgtype)
-        except decline:
-            msg = deserialize_message(data, msg_type)
-        callback(msg)
-
-    return on_raw

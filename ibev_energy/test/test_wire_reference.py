@@ -1,14 +1,15 @@
-"""The monitor's fast per-message path against the reference path it replaces.
+"""The one fast path (bytes -> checked values) against the rosbags reference it replaces.
 
-* :mod:`ibev_msgs_py.cdr_fast` parses rclpy-serialized contract messages field for field
-  as the rosbags typestore does, and its one-pass decode returns exactly what
-  ``monitor_core.decode`` (``validate.decode``, strict=False) returns on the rosbags
-  object, or declines, and it declines exactly the messages the reference rejects;
-* bytes it cannot parse exactly (big-endian, truncated, long tails, bad strings) are
+* :class:`ibev_msgs_py.cdr.Reader` reads rclpy-serialized contract messages field for
+  field as the rosbags typestore does;
+* :class:`ibev_msgs_py.wire.WireDecoder` returns exactly what ``validate.decode`` returns
+  on the rosbags object (both rules: the monitor's and the nodes'), or the same rejection
+  with the same text;
+* bytes it cannot read exactly (big-endian, truncated, long tails, bad strings) are
   declined;
-* :class:`ibev_energy.monitor.bag.BagRecorder` with direct chunk appends writes the same files, byte
-  for byte, as through rosbags' ``Writer.write``;
-* :meth:`RunMonitor.feed_decoded` gives the same report as :meth:`RunMonitor.feed`.
+* :class:`ibev_energy.monitor.bag.BagRecorder` with direct chunk appends writes the same
+  files, byte for byte, as through rosbags' ``Writer.write``;
+* :meth:`RunMonitor.feed_raw` gives the same report as :meth:`RunMonitor.feed`.
 
 No rclpy context is needed (rclpy's serializer only).
 """
@@ -29,10 +30,10 @@ from sensor_msgs.msg import BatteryState, JointState
 from std_msgs.msg import Header
 
 from ibev_energy.monitor import bag as bagio
-from ibev_msgs_py import cdr_fast
-from ibev_energy.monitor.monitor_core import MonitorConfig, Rejected, RunMonitor, decode
+from ibev_energy.monitor.monitor_core import MonitorConfig, Rejected, RunMonitor
 from ibev_energy.monitor.monitor_synth import SynthSpec, synthetic_run
-from ibev_msgs_py import cdr, contract, convert
+from ibev_msgs_py import cdr, contract, convert, validate
+from ibev_msgs_py.wire import WireDecoder
 
 NAMES = ["motor", "wheel", "final_drive", "E4_J", "J4", "soc_frac", "", "ω_m_radps", "電流_a",
          "x" * 300, "J"]
@@ -163,33 +164,35 @@ def same(a, b) -> bool:
 
 
 def rosbags_fields(o, msgtype):
-    """The rosbags object's fields in the layout of :func:`cdr.parse`."""
+    """The rosbags object's fields in the layout of :class:`cdr.Reader`."""
     if msgtype == "rosgraph_msgs/msg/Clock":
         return (o.clock.sec, o.clock.nanosec)
-    head = (o.stamp.sec, o.stamp.nanosec, o.frame_id) if msgtype == "std_msgs/msg/Header" \
-        else (o.header.stamp.sec, o.header.stamp.nanosec, o.header.frame_id)
     if msgtype == "std_msgs/msg/Header":
-        return head
+        return (o.stamp.sec, o.stamp.nanosec)
+    head = (o.header.stamp.sec, o.header.stamp.nanosec)
     if msgtype == "sensor_msgs/msg/JointState":
         return head + (tuple(o.name), o.position, o.velocity, o.effort)
     if msgtype == "geometry_msgs/msg/Vector3Stamped":
         return head + (o.vector.x, o.vector.y, o.vector.z)
     if msgtype == "geometry_msgs/msg/TwistStamped":
-        t = o.twist
-        return head + (t.linear.x, t.linear.y, t.linear.z, t.angular.x, t.angular.y,
-                       t.angular.z)
+        return head + (o.twist.linear.x,)
     if msgtype == "sensor_msgs/msg/BatteryState":
-        return head + (o.voltage, o.temperature, o.current, o.charge, o.capacity,
-                       o.design_capacity, o.percentage, o.power_supply_status,
-                       o.power_supply_health, o.power_supply_technology, o.present,
-                       o.cell_voltage, o.cell_temperature, o.location, o.serial_number)
+        return head + (o.voltage, o.temperature, o.current, o.charge, o.percentage)
     raise KeyError(msgtype)
 
 
-def reference(topic, raw, msgtype):
+def reference(topic, raw, msgtype, strict=False):
     """``(stamp, values)`` of the reference path, or the Rejected."""
     try:
-        return decode(topic, bagio.deserialize(raw, msgtype))
+        return validate.decode(topic, bagio.deserialize(raw, msgtype), strict=strict)
+    except Rejected as rej:
+        return rej
+
+
+def wire(dec, topic, raw):
+    """``WireDecoder.decode``, or the Rejected it raises."""
+    try:
+        return dec.decode(topic, raw)
     except Rejected as rej:
         return rej
 
@@ -199,17 +202,19 @@ TOPICS = [t.name for t in contract.loop_topics()]
 
 # --------------------------------------------------------------------------- parse
 @pytest.mark.parametrize("topic", TOPICS + [contract.PROFILE_END])
-def test_parse_equals_rosbags_field_for_field(topic):
+def test_reader_equals_rosbags_field_for_field(topic):
     msgtype = contract.topic(topic).msg_type
     rng = np.random.default_rng(zlib.crc32(topic.encode()))
+    reader = cdr.Reader()
     for _ in range(300):
         raw = serialize_message(rand_message(rng, topic))
         ref = rosbags_fields(bagio.deserialize(raw, msgtype), msgtype)
-        got = cdr.parse(raw, msgtype)
+        got = reader.read(raw, msgtype)
         assert same(got, ref), (topic, got, ref)
+        assert same(cdr.read(raw, msgtype), ref)  # without the stream's caches
 
 
-def test_parse_reads_the_fast_cdr_padding_after_empty_sequences():
+def test_reader_reads_the_fast_cdr_padding_after_empty_sequences():
     # rclpy (Fast-CDR) appends 8 bytes after an empty trailing float64 sequence (bag.deserialize)
     m = JointState(name=["a", "bb"], position=[1.0, 2.0])
     raw = serialize_message(m)
@@ -218,8 +223,8 @@ def test_parse_reads_the_fast_cdr_padding_after_empty_sequences():
                                    "sensor_msgs/msg/JointState"))
     assert len(raw) == len(plain) + 8
     for data in (raw, plain):
-        f = cdr.parse(data, "sensor_msgs/msg/JointState")
-        assert f[3:] == (("a", "bb"), (1.0, 2.0), (), ())
+        f = cdr.read(data, "sensor_msgs/msg/JointState")
+        assert f[2:] == (("a", "bb"), (1.0, 2.0), (), ())
 
 
 def _typestore_bytes(msg, msgtype, little_endian=True):
@@ -239,7 +244,7 @@ def _typestore_bytes(msg, msgtype, little_endian=True):
 ])
 def test_odd_bytes_are_declined_and_the_reference_still_reads_big_endian(msg, msgtype, topic):
     good = serialize_message(msg)
-    assert cdr_fast.FastDecoder().decode(topic, good) is not None
+    assert WireDecoder(strict=False).decode(topic, good) is not None
     big = _typestore_bytes(msg, msgtype, little_endian=False)
     assert big[:2] == b"\x00\x00"
     odd = {
@@ -250,11 +255,12 @@ def test_odd_bytes_are_declined_and_the_reference_still_reads_big_endian(msg, ms
         "short": good[:3],
     }
     for what, data in odd.items():
-        dec = cdr_fast.FastDecoder()
-        assert dec.decode(topic, data) is None, what
-        assert dec.declined == {topic: 1}, what
+        for strict in (False, True):
+            dec = WireDecoder(strict=strict)
+            assert dec.decode(topic, data) is None, what
+            assert dec.declined == {topic: 1}, what
         with pytest.raises(cdr.Decline):
-            cdr.parse(data, msgtype)
+            cdr.read(data, msgtype)
     # the reference path reads the big-endian message to the same values
     assert same(reference(topic, big, msgtype), reference(topic, good, msgtype))
 
@@ -266,50 +272,58 @@ def test_a_bad_string_is_declined():
     at = 4 + 8 + 8 + 4 + 4 + 5
     assert raw[at] == 0 and bytes(raw[at - 5:at]) == b"motor"
     raw[at] = ord("x")
-    assert cdr_fast.FastDecoder().decode(contract.JOINT_STATES, bytes(raw)) is None
+    assert WireDecoder().decode(contract.JOINT_STATES, bytes(raw)) is None
     raw[at] = 0
     raw[at - 1] = 0xff  # invalid UTF-8
-    assert cdr_fast.FastDecoder().decode(contract.JOINT_STATES, bytes(raw)) is None
+    assert WireDecoder().decode(contract.JOINT_STATES, bytes(raw)) is None
 
 
-# --------------------------------------------------------------------------- one pass
+# --------------------------------------------------------------------------- decode
+def _same_result(got, ref):
+    if isinstance(ref, Rejected):
+        return (isinstance(got, Rejected) and (got.reason, str(got)) == (ref.reason, str(ref))
+                and got.stamp_ns == ref.stamp_ns is not None)
+    return (isinstance(got, tuple) and got[0] == ref[0] and type(got[0]) is int
+            and list(got[1]) == list(ref[1])  # same keys, same order
+            and same(list(got[1].values()), list(ref[1].values())))
+
+
+@pytest.mark.parametrize("strict", [False, True], ids=["monitor", "nodes"])
 @pytest.mark.parametrize("topic", TOPICS)
-def test_decode_equals_the_reference_or_declines_exactly_its_rejections(topic):
+def test_decode_equals_the_reference_and_rejects_exactly_its_rejections(topic, strict):
     msgtype = contract.topic(topic).msg_type
     rng = np.random.default_rng(1000 + zlib.crc32(topic.encode()))
-    dec = cdr_fast.FastDecoder()
+    dec = WireDecoder(strict=strict)
     accepted = rejected = 0
     for _ in range(400):
         raw = serialize_message(rand_message(rng, topic))
-        ref = reference(topic, raw, msgtype)
-        got = dec.decode(topic, raw)
+        ref = reference(topic, raw, msgtype, strict)
+        got = wire(dec, topic, raw)
         # the same bytes again: the names cache and the sequence layout hit now
-        assert same(dec.decode(topic, raw), got)
+        assert _same_result(wire(dec, topic, raw), ref)
+        assert _same_result(got, ref), (topic, got, ref)
         if isinstance(ref, Rejected):
-            assert got is None, (topic, ref, got)
             rejected += 1
         else:
-            assert got is not None, (topic, ref)
-            assert got[0] == ref[0] and type(got[0]) is int
-            assert list(got[1]) == list(ref[1])  # same keys, same order
-            assert same(list(got[1].values()), list(ref[1].values())), (got, ref)
             accepted += 1
     # the corpus exercises both sides
-    assert accepted >= 40 and (rejected >= 20 or topic == contract.CLOCK), (accepted, rejected)
-    assert dec.declined.get(topic, 0) == 2 * rejected
+    assert accepted >= 40 and (rejected >= 20 or topic == contract.CLOCK and not strict), \
+        (accepted, rejected)
+    assert dec.declined == {}
 
 
 def test_reference_end_and_unknown_topics_are_declined():
-    dec = cdr_fast.FastDecoder()
+    dec = WireDecoder(strict=False)
     raw = serialize_message(Header(frame_id="flat"))
     assert not dec.handles(contract.PROFILE_END)
+    assert dec.handles(contract.PLANT_ENERGY)
     assert dec.decode(contract.PROFILE_END, raw) is None
     assert dec.decode("energy/indices", raw) is None
     assert dec.declined == {contract.PROFILE_END: 1, "energy/indices": 1}
 
 
 def test_the_names_cache_follows_changed_names():
-    dec = cdr_fast.FastDecoder()
+    dec = WireDecoder(strict=False)
     t = contract.PLANT_STATE
     js = "sensor_msgs/msg/JointState"
     a = _typestore_bytes(JointState(name=["i_m_a", "soc_frac"], position=[1.0, 0.5]), js)
@@ -325,40 +339,34 @@ def test_the_names_cache_follows_changed_names():
     good = _typestore_bytes(JointState(name=["motor"], position=[0.0], velocity=[1.0]), js)
     bad = _typestore_bytes(JointState(name=["rotom"], position=[0.0], velocity=[1.0]), js)
     assert dec.decode(j, good)[1]["motor_omega_radps"] == 1.0
-    assert dec.decode(j, bad) is None
-    assert isinstance(reference(j, bad, "sensor_msgs/msg/JointState"), Rejected)
+    assert _same_result(wire(dec, j, bad), reference(j, bad, js))
+    assert wire(dec, j, bad).reason == "unknown_joint"
 
 
 @pytest.mark.parametrize("topic", [contract.ESTIMATE, contract.JOINT_STATES])
 def test_the_layout_cache_follows_changed_counts(topic):
-    dec = cdr_fast.FastDecoder()
+    dec, reader = WireDecoder(strict=False), cdr.Reader()
     names = ["motor", "wheel"]
     seq = [([1.0, 2.0], [], []), ([1.0, 2.0], [3.0, 4.0], []), ([5.0, 6.0], [], []),
            ([], [], []), ([1.0, 2.0], [3.0, 4.0], [5.0, 6.0]), ([1.0, 2.0], [3.0], []),
            ([7.0, 8.0], [9.0, 1.0], [2.0, 3.0]), ([7.0, 8.0], [9.0, 1.0], [2.0, 3.0])]
-    reads = []
-    spy = cdr_fast._names  # the name FastDecoder calls (imported from ibev_msgs_py.cdr)
-    try:  # count the names parses: the cache must hit
-        cdr_fast._names = lambda b, p: reads.append(p) or spy(b, p)
-        for pos, vel, eff in seq:
-            # rosbags' encoding: zero padding (rclpy's padding bytes vary from message to
-            # message, which only costs a names cache miss)
-            raw = _typestore_bytes(JointState(name=names, position=pos, velocity=vel,
-                                              effort=eff), "sensor_msgs/msg/JointState")
-            ref = reference(topic, raw, "sensor_msgs/msg/JointState")
-            got = dec.decode(topic, raw)
-            if isinstance(ref, Rejected):
-                assert got is None
-            else:
-                assert same(got, ref), (pos, vel, eff, got, ref)
-    finally:
-        cdr_fast._names = spy
-    assert len(reads) == 1
-    assert dec.declined  # some of these are rejected (lengths, NaN motor velocity)
+    read_names, rejected = [], 0
+    for pos, vel, eff in seq:
+        # rosbags' encoding: zero padding (rclpy's padding bytes vary from message to
+        # message, which only costs a names cache miss)
+        raw = _typestore_bytes(JointState(name=names, position=pos, velocity=vel,
+                                          effort=eff), "sensor_msgs/msg/JointState")
+        ref = reference(topic, raw, "sensor_msgs/msg/JointState")
+        assert _same_result(wire(dec, topic, raw), ref), (pos, vel, eff, ref)
+        rejected += isinstance(ref, Rejected)
+        read_names.append(reader.joint_state(raw)[2])
+    # the names were read once: the cache hands out the same tuple
+    assert all(n is read_names[0] for n in read_names)
+    assert rejected  # some of these are rejected (lengths, NaN motor velocity)
 
 
 def test_synthetic_run_is_decoded_without_a_decline():
-    dec = cdr_fast.FastDecoder()
+    dec = WireDecoder(strict=False)
     n = 0
     for topic, msg in synthetic_run(SynthSpec(n_steps=30)):
         raw = serialize_message(msg)
@@ -372,24 +380,24 @@ def test_synthetic_run_is_decoded_without_a_decline():
 
 
 # --------------------------------------------------------------------------- core
-def test_feed_decoded_gives_the_report_of_feed():
+def test_feed_raw_gives_the_report_of_feed():
     spec = SynthSpec(n_steps=150)
-    dec = cdr_fast.FastDecoder()
+    dec = WireDecoder(strict=False)
     cores = [RunMonitor(MonitorConfig(trace_points=0)) for _ in range(2)]
-    extra = [(contract.MOTOR, convert.motor_to_msg(0, math.nan, 1.0, 1.0))]  # one rejection
+    t = contract.stamp_ns(20, spec.dt_ns)
+    extra = [(contract.MOTOR, convert.motor_to_msg(t, math.nan, 1.0, 1.0)),  # rejections
+             (contract.PLANT_STATE, convert.labelled_to_msg(t, ["a"], [1e16]))]
     for i, (topic, msg) in enumerate(list(synthetic_run(spec)) + extra):
         raw = serialize_message(msg)
         msgtype = contract.topic(topic).msg_type
         r0 = cores[0].feed(topic, bagio.deserialize(raw, msgtype), log_time_ns=i)
-        got = dec.decode(topic, raw)
-        if got is None:
-            r1 = cores[1].feed(topic, bagio.deserialize(raw, msgtype), log_time_ns=i)
-        else:
-            r1 = cores[1].feed_decoded(topic, got[0], got[1], log_time_ns=i)
+        r1, _ = cores[1].feed_raw(topic, raw, msgtype, dec, log_time_ns=i)
         assert (r0 is None) == (r1 is None) and str(r0) == str(r1)
     reps = [json.dumps(c.report(), sort_keys=True) for c in cores]
     assert reps[0] == reps[1]
-    assert json.loads(reps[0])["rejected"] == {"plant/motor": {"nonfinite": 1}}
+    assert json.loads(reps[0])["rejected"] == {"plant/motor": {"nonfinite": 1},
+                                               "plant/state": {"range": 1}}
+    assert dec.declined == {}  # the once-per-run headers are not offered to it
     with pytest.raises(KeyError, match="'reference/end' is not a loop topic"):
         cores[1].feed_decoded(contract.PROFILE_END, 0, {})
 
