@@ -112,7 +112,8 @@ def check_value(value: Any, kind: str, name: str, allow_nan: bool = False) -> fl
 # and CDR bytes (:mod:`ibev_msgs_py.wire`) are checked by the same code. The common case
 # is one comparison per value (this runs for every message of every subscriber); a value
 # outside it goes through check_value, which gives the reason (or lets a NaN pass where
-# the contract allows it).
+# the contract allows it). A rejection carries the message's stamp: a node answers the
+# step of a rejected command.
 _NS = convert.NS_PER_S
 _MOTOR = convert.MOTOR_JOINT
 _LIM = {k: (float(lo), float(hi)) for k, (lo, hi) in LIMITS.items()}
@@ -146,8 +147,14 @@ def _unique(names: Tuple[str, ...], topic: str) -> None:
             seen.add(n)
 
 
+_last_joint_keys: List[Any] = [None, None]  # names tuple, its keys
+
+
 def _joint_keys(names: Tuple[str, ...], topic: str):
     """``(name, angle key, omega key, torque key, NaN speed allowed)`` per joint."""
+    last = _last_joint_keys
+    if names is last[0]:  # a reader hands out the same tuple while the names stay
+        return last[1]
     keys = _JOINT_KEYS.get(names)
     if keys is None:
         for n in names:
@@ -159,6 +166,7 @@ def _joint_keys(names: Tuple[str, ...], topic: str):
         keys = _JOINT_KEYS[names] = tuple(
             (n, f"{n}_angle_rad", f"{n}_omega_radps", f"{n}_torque_nm", n != _MOTOR)
             for n in names)
+    last[0], last[1] = names, keys
     return keys
 
 
@@ -172,131 +180,171 @@ def _joint_field(topic: str, label: str, arr: Tuple[float, ...], n_j: int):
 
 def _stamp_only(topic: str, f: Tuple[Any, ...], strict: bool):
     sec, nsec = f
-    if strict and not 0 <= nsec < _NS:
-        raise _bad_nanosec(topic, nsec)
-    return sec * _NS + nsec, {}
+    stamp = sec * _NS + nsec
+    try:
+        if strict and not 0 <= nsec < _NS:
+            raise _bad_nanosec(topic, nsec)
+        return stamp, {}
+    except Rejected as rej:
+        rej.stamp_ns = stamp
+        raise
 
 
 def _joint_states(topic: str, f: Tuple[Any, ...], strict: bool):
     # the layout of convert.joint_states_from_msg (an empty field = not measured, NaN)
     sec, nsec, names, pos, vel, eff = f
-    if strict and not 0 <= nsec < _NS:
-        raise _bad_nanosec(topic, nsec)
-    keys = _joint_keys(names, topic)
-    if strict:
-        _unique(names, topic)
-    n_j = len(names)
-    if len(pos) != n_j:
-        pos = _joint_field(topic, "position", pos, n_j)
-    if len(vel) != n_j:
-        vel = _joint_field(topic, "velocity", vel, n_j)
-    if len(eff) != n_j:
-        eff = _joint_field(topic, "effort", eff, n_j)
-    vals: Dict[str, float] = {}
-    for (n, ka, ko, kt, nan_ok), a, o, t in zip(keys, pos, vel, eff):
-        # NaN = not measured (contract); only the motor velocity (the output y) is required
-        if not _ANGLE_LO <= a <= _ANGLE_HI:
-            a = check_value(a, "angle_rad", f"{n}.position", True)
-        if not _OMEGA_LO <= o <= _OMEGA_HI:
-            o = check_value(o, "omega_radps", f"{n}.velocity", allow_nan=nan_ok)
-        if not _TORQUE_LO <= t <= _TORQUE_HI:
-            t = check_value(t, "torque_nm", f"{n}.effort", True)
-        vals[ka] = a
-        vals[ko] = o
-        vals[kt] = t
-    return sec * _NS + nsec, vals
+    stamp = sec * _NS + nsec
+    try:
+        if strict and not 0 <= nsec < _NS:
+            raise _bad_nanosec(topic, nsec)
+        keys = _joint_keys(names, topic)
+        if strict:
+            _unique(names, topic)
+        n_j = len(names)
+        if len(pos) != n_j:
+            pos = _joint_field(topic, "position", pos, n_j)
+        if len(vel) != n_j:
+            vel = _joint_field(topic, "velocity", vel, n_j)
+        if len(eff) != n_j:
+            eff = _joint_field(topic, "effort", eff, n_j)
+        vals: Dict[str, float] = {}
+        for (n, ka, ko, kt, nan_ok), a, o, t in zip(keys, pos, vel, eff):
+            # NaN = not measured (contract); only the motor velocity (the output y) is required
+            if not _ANGLE_LO <= a <= _ANGLE_HI:
+                a = check_value(a, "angle_rad", f"{n}.position", True)
+            if not _OMEGA_LO <= o <= _OMEGA_HI:
+                o = check_value(o, "omega_radps", f"{n}.velocity", allow_nan=nan_ok)
+            if not _TORQUE_LO <= t <= _TORQUE_HI:
+                t = check_value(t, "torque_nm", f"{n}.effort", True)
+            vals[ka] = a
+            vals[ko] = o
+            vals[kt] = t
+        return stamp, vals
+    except Rejected as rej:
+        rej.stamp_ns = stamp
+        raise
 
 
 def _labelled(topic: str, f: Tuple[Any, ...], strict: bool):
     # the layout of convert.labelled_from_msg, read without numpy (this runs every step)
     sec, nsec, names, values, variances, _ = f
-    if strict and not 0 <= nsec < _NS:
-        raise _bad_nanosec(topic, nsec)
-    if len(values) != len(names):
-        raise Rejected("length", f"{topic}: labelled vector has {len(names)} names but "
-                       f"{len(values)} positions")
-    if variances and len(variances) != len(names):
-        raise Rejected("length", f"{topic}: labelled vector has {len(names)} names but "
-                       f"{len(variances)} variances")
-    if strict:
-        _unique(names, topic)
-    lo, hi = _LABEL_LO, _LABEL_HI
-    if values:
-        s = sum(values)  # finite only if every value is: then min and max decide
-        if not (s - s == 0.0 and lo <= min(values) and max(values) <= hi):
-            # the paper forms J* of plant/energy are NaN where undefined (J4 of the simple
-            # models)
-            nan_ok = "J" if topic == contract.PLANT_ENERGY else None
-            for n, p in zip(names, values):
-                if not lo <= p <= hi and not (p != p and nan_ok and n.startswith(nan_ok)):
-                    check_value(p, "labelled", f"{topic}[{n}]")  # raises: the reason
-    if variances:
-        s = sum(variances)
-        if not (s - s == 0.0 and lo <= min(variances) and max(variances) <= hi):
-            for n, v in zip(names, variances):
-                check_value(v, "labelled", f"{topic} variance[{n}]")
-    return sec * _NS + nsec, dict(zip(names, values))
+    stamp = sec * _NS + nsec
+    try:
+        if strict and not 0 <= nsec < _NS:
+            raise _bad_nanosec(topic, nsec)
+        if len(values) != len(names):
+            raise Rejected("length", f"{topic}: labelled vector has {len(names)} names but "
+                           f"{len(values)} positions")
+        if variances and len(variances) != len(names):
+            raise Rejected("length", f"{topic}: labelled vector has {len(names)} names but "
+                           f"{len(variances)} variances")
+        if strict:
+            _unique(names, topic)
+        lo, hi = _LABEL_LO, _LABEL_HI
+        if values:
+            s = sum(values)  # finite only if every value is: then min and max decide
+            if not (s - s == 0.0 and lo <= min(values) and max(values) <= hi):
+                # the paper forms J* of plant/energy are NaN where undefined (J4 of the simple
+                # models)
+                nan_ok = "J" if topic == contract.PLANT_ENERGY else None
+                for n, p in zip(names, values):
+                    if not lo <= p <= hi and not (p != p and nan_ok and n.startswith(nan_ok)):
+                        check_value(p, "labelled", f"{topic}[{n}]")  # raises: the reason
+        if variances:
+            s = sum(variances)
+            if not (s - s == 0.0 and lo <= min(variances) and max(variances) <= hi):
+                for n, v in zip(names, variances):
+                    check_value(v, "labelled", f"{topic} variance[{n}]")
+        return stamp, dict(zip(names, values))
+    except Rejected as rej:
+        rej.stamp_ns = stamp
+        raise
 
 
 def _battery(topic: str, f: Tuple[Any, ...], strict: bool):
     sec, nsec, voltage, temp, current, charge, soc = f
-    if strict and not 0 <= nsec < _NS:
-        raise _bad_nanosec(topic, nsec)
-    i_b = -current  # the ROS sign flipped to the paper sign (convert.battery_from_msg)
-    if not _VOLTAGE_LO <= voltage <= _VOLTAGE_HI:
-        check_value(voltage, "voltage_v", "voltage")
-    if not _CURRENT_LO <= i_b <= _CURRENT_HI:
-        check_value(i_b, "current_a", "current")
-    if not _SOC_LO <= soc <= _SOC_HI:
-        check_value(soc, "soc_frac", "percentage")
-    if not _TEMP_LO <= temp <= _TEMP_HI:
-        temp = check_value(temp, "temp_c", "temperature", allow_nan=True)
-    if not _CHARGE_LO <= charge <= _CHARGE_HI:
-        charge = check_value(charge, "charge_ah", "charge", allow_nan=True)
-    return sec * _NS + nsec, {"v_b_v": voltage, "i_b_a": i_b, "soc_frac": soc,
-                              "temp_c": temp, "charge_ah": charge}
+    stamp = sec * _NS + nsec
+    try:
+        if strict and not 0 <= nsec < _NS:
+            raise _bad_nanosec(topic, nsec)
+        i_b = -current  # the ROS sign flipped to the paper sign (convert.battery_from_msg)
+        if not _VOLTAGE_LO <= voltage <= _VOLTAGE_HI:
+            check_value(voltage, "voltage_v", "voltage")
+        if not _CURRENT_LO <= i_b <= _CURRENT_HI:
+            check_value(i_b, "current_a", "current")
+        if not _SOC_LO <= soc <= _SOC_HI:
+            check_value(soc, "soc_frac", "percentage")
+        if not _TEMP_LO <= temp <= _TEMP_HI:
+            temp = check_value(temp, "temp_c", "temperature", allow_nan=True)
+        if not _CHARGE_LO <= charge <= _CHARGE_HI:
+            charge = check_value(charge, "charge_ah", "charge", allow_nan=True)
+        return stamp, {"v_b_v": voltage, "i_b_a": i_b, "soc_frac": soc,
+                                  "temp_c": temp, "charge_ah": charge}
+    except Rejected as rej:
+        rej.stamp_ns = stamp
+        raise
 
 
 def _motor(topic: str, f: Tuple[Any, ...], strict: bool):
     sec, nsec, i_m, v_m, v_b = f
-    if strict and not 0 <= nsec < _NS:
-        raise _bad_nanosec(topic, nsec)
-    if not (_CURRENT_LO <= i_m <= _CURRENT_HI and _VOLTAGE_LO <= v_m <= _VOLTAGE_HI
-            and _VOLTAGE_LO <= v_b <= _VOLTAGE_HI):
-        check_value(i_m, "current_a", "vector.x (i_m)")
-        check_value(v_m, "voltage_v", "vector.y (V_m)")
-        check_value(v_b, "voltage_v", "vector.z (V_b)")
-    return sec * _NS + nsec, {"i_m_a": i_m, "v_m_v": v_m, "v_b_v": v_b}
+    stamp = sec * _NS + nsec
+    try:
+        if strict and not 0 <= nsec < _NS:
+            raise _bad_nanosec(topic, nsec)
+        if not (_CURRENT_LO <= i_m <= _CURRENT_HI and _VOLTAGE_LO <= v_m <= _VOLTAGE_HI
+                and _VOLTAGE_LO <= v_b <= _VOLTAGE_HI):
+            check_value(i_m, "current_a", "vector.x (i_m)")
+            check_value(v_m, "voltage_v", "vector.y (V_m)")
+            check_value(v_b, "voltage_v", "vector.z (V_b)")
+        return stamp, {"i_m_a": i_m, "v_m_v": v_m, "v_b_v": v_b}
+    except Rejected as rej:
+        rej.stamp_ns = stamp
+        raise
 
 
 def _command(topic: str, f: Tuple[Any, ...], strict: bool):
     sec, nsec, u_c, u_unsat, x_i = f
-    if strict and not 0 <= nsec < _NS:
-        raise _bad_nanosec(topic, nsec)
-    if not (_DUTY_LO <= u_c <= _DUTY_HI and _LABEL_LO <= u_unsat <= _LABEL_HI
-            and _LABEL_LO <= x_i <= _LABEL_HI):
-        check_value(u_c, "duty", "vector.x (u_c)")
-        check_value(u_unsat, "labelled", "vector.y (unsaturated)")
-        check_value(x_i, "labelled", "vector.z (integrator)")
-    return sec * _NS + nsec, {"u_c": u_c, "u_unsat": u_unsat, "x_i": x_i}
+    stamp = sec * _NS + nsec
+    try:
+        if strict and not 0 <= nsec < _NS:
+            raise _bad_nanosec(topic, nsec)
+        if not (_DUTY_LO <= u_c <= _DUTY_HI and _LABEL_LO <= u_unsat <= _LABEL_HI
+                and _LABEL_LO <= x_i <= _LABEL_HI):
+            check_value(u_c, "duty", "vector.x (u_c)")
+            check_value(u_unsat, "labelled", "vector.y (unsaturated)")
+            check_value(x_i, "labelled", "vector.z (integrator)")
+        return stamp, {"u_c": u_c, "u_unsat": u_unsat, "x_i": x_i}
+    except Rejected as rej:
+        rej.stamp_ns = stamp
+        raise
 
 
 def _grade(topic: str, f: Tuple[Any, ...], strict: bool):
     sec, nsec, g = f[0], f[1], f[2]
-    if strict and not 0 <= nsec < _NS:
-        raise _bad_nanosec(topic, nsec)
-    if not _GRADE_LO <= g <= _GRADE_HI:
-        check_value(g, "grade_frac", "vector.x (grade)")
-    return sec * _NS + nsec, {"grade_frac": g}
+    stamp = sec * _NS + nsec
+    try:
+        if strict and not 0 <= nsec < _NS:
+            raise _bad_nanosec(topic, nsec)
+        if not _GRADE_LO <= g <= _GRADE_HI:
+            check_value(g, "grade_frac", "vector.x (grade)")
+        return stamp, {"grade_frac": g}
+    except Rejected as rej:
+        rej.stamp_ns = stamp
+        raise
 
 
 def _speed(topic: str, f: Tuple[Any, ...], strict: bool):
     sec, nsec, v = f
-    if strict and not 0 <= nsec < _NS:
-        raise _bad_nanosec(topic, nsec)
-    if not _SPEED_LO <= v <= _SPEED_HI:
-        check_value(v, "speed_mps", "twist.linear.x")
-    return sec * _NS + nsec, {"speed_mps": v}
+    stamp = sec * _NS + nsec
+    try:
+        if strict and not 0 <= nsec < _NS:
+            raise _bad_nanosec(topic, nsec)
+        if not _SPEED_LO <= v <= _SPEED_HI:
+            check_value(v, "speed_mps", "twist.linear.x")
+        return stamp, {"speed_mps": v}
+    except Rejected as rej:
+        rej.stamp_ns = stamp
+        raise
 
 
 #: topic -> rule(topic, fields, strict) -> (stamp_ns, values)
@@ -346,11 +394,22 @@ def values(topic: str, fields: Tuple[Any, ...], strict: bool = True
     rule = _RULES.get(topic)
     if rule is None:
         raise _unknown(topic)
-    try:
-        return rule(topic, fields, strict)
-    except Rejected as rej:
-        rej.stamp_ns = fields[0] * _NS + fields[1]
-        raise
+    return rule(topic, fields, strict)
+
+
+def rule_of(topic: str) -> Callable[[str, Tuple[Any, ...], bool], Tuple[int, Dict[str, float]]]:
+    """The rule :func:`values` applies to ``topic``: ``rule(topic, fields, strict)``
+    (for a caller that checks many messages of one topic, :mod:`ibev_msgs_py.wire`).
+
+    Raises
+    ------
+    KeyError
+        ``topic`` is not a contract input topic.
+    """
+    rule = _RULES.get(topic)
+    if rule is None:
+        raise _unknown(topic)
+    return rule
 
 
 def _floats(seq: Any) -> Tuple[float, ...]:

@@ -40,13 +40,13 @@ class WireDecoder:
         #: messages declined per topic (decoded the reference way by the caller)
         self.declined: Dict[str, int] = {}
         # a reader per topic: each keeps the caches of its own stream
-        self._read: Dict[str, Callable[[bytes], Tuple]] = {
-            topic: getattr(cdr.Reader(), cdr.MSGTYPES[msgtype])
+        self._topics: Dict[str, Tuple[Callable[[bytes], Tuple], Callable]] = {
+            topic: (getattr(cdr.Reader(), cdr.MSGTYPES[msgtype]), validate.rule_of(topic))
             for topic, msgtype in TYPE_OF.items()}
 
     def handles(self, topic: str) -> bool:
         """True if :meth:`decode` reads messages of ``topic`` at all."""
-        return topic in self._read
+        return topic in self._topics
 
     def decode(self, topic: str, raw) -> Optional[Tuple[int, Dict[str, float]]]:
         """``validate.decode(topic, msg, strict)`` of the message serialized in ``raw``.
@@ -64,13 +64,14 @@ class WireDecoder:
             Exactly the rejection (reason and text) of ``validate.decode``; its
             ``stamp_ns`` is the message's stamp.
         """
-        read = self._read.get(topic)
-        if read is not None:
+        got = self._topics.get(topic)
+        if got is not None:
+            read, rule = got
             try:
                 fields = read(raw if type(raw) is bytes else bytes(raw))
             except _DECLINE:
                 pass
             else:
-                return validate.values(topic, fields, self.strict)
+                return rule(topic, fields, self.strict)
         self.declined[topic] = self.declined.get(topic, 0) + 1
         return None

@@ -439,7 +439,10 @@ class RunMonitor:
         if topic not in self.accepted:
             raise KeyError(f"feed_decoded: {topic!r} is not a loop topic; accepted: "
                            f"{', '.join(self.accepted)}")
-        self._log_time(log_time_ns)
+        if log_time_ns is not None:  # _log_time, inline: this runs for every message
+            if self._t_first_ns is None:
+                self._t_first_ns = int(log_time_ns)
+            self._t_last_ns = int(log_time_ns)
         return self._file(topic, stamp_ns, values)
 
     def _file(self, topic: str, stamp: int, values: Dict[str, float]) -> Optional[Rejected]:
