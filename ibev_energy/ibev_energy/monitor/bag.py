@@ -11,7 +11,7 @@ Writing (:class:`BagRecorder`)
   mcap writer's pending chunk itself (one ``struct.pack`` and two writes; measured 1.3
   instead of 3.3 us per message, ``benchmarks/monitor_path.py``), keeping every counter
   the writer's ``close`` reads; the file is byte for byte what ``Writer.write`` writes
-  (``test_cdr_fast.py`` compares them). A rosbags whose writer does not look like 0.11's
+  (``test_wire_reference.py`` compares them). A rosbags whose writer does not look like 0.11's
   falls back to ``Writer.write``; so does ``BagRecorder(direct=False)``.
 * Streaming: rosbags holds one pending chunk in memory (closed at 1 MiB); :meth:`flush`
   closes the pending chunk and flushes the file, and the monitor calls it once a second,

@@ -120,7 +120,7 @@ class MonitorNodeParams:
                                   "steps of plant/energy taken; must not exceed the plant's "
                                   "ack_window_steps", lo=1,
                                   hi=contract.LOOP_QOS.depth - 1, read_only=True)
-    fast_decode: bool = param(True, "decode the loop topics' CDR in one pass "
+    fast_decode: bool = param(True, "decode the loop topics from their CDR bytes "
                               "(ibev_msgs_py.wire; same values and rejections); false: "
                               "rosbags decoder + validate.decode for every message",
                               read_only=True)
