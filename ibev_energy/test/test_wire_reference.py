@@ -33,6 +33,7 @@ from ibev_energy.monitor import bag as bagio
 from ibev_energy.monitor.monitor_core import MonitorConfig, Rejected, RunMonitor
 from ibev_energy.monitor.monitor_synth import SynthSpec, synthetic_run
 from ibev_msgs_py import cdr, contract, convert, validate
+from ibev_msgs_py.wire import TYPE_OF as wire_types
 from ibev_msgs_py.wire import WireDecoder
 
 NAMES = ["motor", "wheel", "final_drive", "E4_J", "J4", "soc_frac", "", "ω_m_radps", "電流_a",
@@ -167,8 +168,6 @@ def rosbags_fields(o, msgtype):
     """The rosbags object's fields in the layout of :class:`cdr.Reader`."""
     if msgtype == "rosgraph_msgs/msg/Clock":
         return (o.clock.sec, o.clock.nanosec)
-    if msgtype == "std_msgs/msg/Header":
-        return (o.stamp.sec, o.stamp.nanosec)
     head = (o.header.stamp.sec, o.header.stamp.nanosec)
     if msgtype == "sensor_msgs/msg/JointState":
         return head + (tuple(o.name), o.position, o.velocity, o.effort)
@@ -201,7 +200,7 @@ TOPICS = [t.name for t in contract.loop_topics()]
 
 
 # --------------------------------------------------------------------------- parse
-@pytest.mark.parametrize("topic", TOPICS + [contract.PROFILE_END])
+@pytest.mark.parametrize("topic", TOPICS)
 def test_reader_equals_rosbags_field_for_field(topic):
     msgtype = contract.topic(topic).msg_type
     rng = np.random.default_rng(zlib.crc32(topic.encode()))
@@ -211,7 +210,7 @@ def test_reader_equals_rosbags_field_for_field(topic):
         ref = rosbags_fields(bagio.deserialize(raw, msgtype), msgtype)
         got = reader.read(raw, msgtype)
         assert same(got, ref), (topic, got, ref)
-        assert same(cdr.read(raw, msgtype), ref)  # without the stream's caches
+        assert same(cdr.Reader().read(raw, msgtype), ref)  # without the stream's caches
 
 
 def test_reader_reads_the_fast_cdr_padding_after_empty_sequences():
@@ -223,7 +222,7 @@ def test_reader_reads_the_fast_cdr_padding_after_empty_sequences():
                                    "sensor_msgs/msg/JointState"))
     assert len(raw) == len(plain) + 8
     for data in (raw, plain):
-        f = cdr.read(data, "sensor_msgs/msg/JointState")
+        f = cdr.Reader().read(data, "sensor_msgs/msg/JointState")
         assert f[2:] == (("a", "bb"), (1.0, 2.0), (), ())
 
 
@@ -260,7 +259,7 @@ def test_odd_bytes_are_declined_and_the_reference_still_reads_big_endian(msg, ms
             assert dec.decode(topic, data) is None, what
             assert dec.declined == {topic: 1}, what
         with pytest.raises(cdr.Decline):
-            cdr.read(data, msgtype)
+            cdr.Reader().read(data, msgtype)
     # the reference path reads the big-endian message to the same values
     assert same(reference(topic, big, msgtype), reference(topic, good, msgtype))
 
@@ -315,8 +314,7 @@ def test_decode_equals_the_reference_and_rejects_exactly_its_rejections(topic, s
 def test_reference_end_and_unknown_topics_are_declined():
     dec = WireDecoder(strict=False)
     raw = serialize_message(Header(frame_id="flat"))
-    assert not dec.handles(contract.PROFILE_END)
-    assert dec.handles(contract.PLANT_ENERGY)
+    assert contract.PROFILE_END not in wire_types and contract.PLANT_ENERGY in wire_types
     assert dec.decode(contract.PROFILE_END, raw) is None
     assert dec.decode("energy/indices", raw) is None
     assert dec.declined == {contract.PROFILE_END: 1, "energy/indices": 1}

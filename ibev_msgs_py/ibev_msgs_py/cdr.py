@@ -160,13 +160,6 @@ class Reader:
         return _TIME(b, 4)
 
     @staticmethod
-    def header(b: bytes) -> Tuple[int, int]:
-        """``std_msgs/Header``: ``(sec, nanosec)``."""
-        sec, nsec, p = _header(b)
-        _end(b, p)
-        return sec, nsec
-
-    @staticmethod
     def vector3_stamped(b: bytes) -> Tuple[int, int, float, float, float]:
         """``geometry_msgs/Vector3Stamped``: ``(sec, nanosec, x, y, z)``."""
         sec, nsec, p = _header(b)
@@ -265,14 +258,8 @@ class Reader:
 #: The message types :class:`Reader` reads, with the name of its method.
 MSGTYPES: Dict[str, str] = {
     "rosgraph_msgs/msg/Clock": "clock",
-    "std_msgs/msg/Header": "header",
     "sensor_msgs/msg/JointState": "joint_state",
     "geometry_msgs/msg/Vector3Stamped": "vector3_stamped",
     "geometry_msgs/msg/TwistStamped": "twist_stamped",
     "sensor_msgs/msg/BatteryState": "battery_state",
 }
-
-
-def read(raw, msgtype: str) -> Tuple[Any, ...]:
-    """:meth:`Reader.read` without caches (tests, one-off reads)."""
-    return Reader().read(raw, msgtype)

@@ -374,7 +374,7 @@ def values(topic: str, fields: Tuple[Any, ...], strict: bool = True
     """Check the fields of one contract message; ``(stamp_ns, values)`` as :func:`decode`.
 
     ``fields`` by topic (what :class:`ibev_msgs_py.cdr.Reader` reads, and
-    :func:`fields_of` takes from a message object; sequences as tuples of float):
+    what :func:`decode` takes from a message object; sequences as tuples of float):
 
     * ``clock``, ``reference/end``, ``plant/start``: ``(sec, nanosec)``;
     * ``plant/joint_states`` and the labelled vectors (``plant/state``, ``plant/energy``,
@@ -420,7 +420,7 @@ def _time(t: Any) -> Tuple[int, int]:
     return int(t.sec), int(t.nanosec)
 
 
-def fields_of(topic: str, msg: Any) -> Tuple[Any, ...]:
+def _fields_of(topic: str, msg: Any) -> Tuple[Any, ...]:
     """The fields :func:`values` checks, read by attribute from a message object (rclpy,
     rosbags or a stand-in with the same attributes).
 
@@ -488,7 +488,7 @@ def decode(topic: str, msg: Any, strict: bool = True) -> Tuple[int, Dict[str, fl
     KeyError
         ``topic`` is not a contract input topic.
     """
-    return values(topic, fields_of(topic, msg), strict)
+    return values(topic, _fields_of(topic, msg), strict)
 
 
 def stamp_of(topic: str, msg: Any) -> Optional[int]:

@@ -44,10 +44,6 @@ class WireDecoder:
             topic: (getattr(cdr.Reader(), cdr.MSGTYPES[msgtype]), validate.rule_of(topic))
             for topic, msgtype in TYPE_OF.items()}
 
-    def handles(self, topic: str) -> bool:
-        """True if :meth:`decode` reads messages of ``topic`` at all."""
-        return topic in self._topics
-
     def decode(self, topic: str, raw) -> Optional[Tuple[int, Dict[str, float]]]:
         """``validate.decode(topic, msg, strict)`` of the message serialized in ``raw``.
 

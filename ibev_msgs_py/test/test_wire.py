@@ -101,11 +101,11 @@ def test_odd_bytes_are_declined(cls):
         m.name, m.position = ["motor"], [1.0]
     raw = serialize_message(m)
     name = _type_name(cls)
-    cdr.read(raw, name)  # the bytes as sent are read
+    cdr.Reader().read(raw, name)  # the bytes as sent are read
     for bad, why in ((raw[:-9], "truncated"), (b"\x00\x00" + raw[2:], "big-endian"),
                      (raw + bytes(16), "16 trailing bytes")):
         with pytest.raises(cdr.Decline):
-            cdr.read(bad, name)
+            cdr.Reader().read(bad, name)
 
 
 def _outcome(fn, *args):

@@ -229,14 +229,25 @@ class IbevNode(Node):
 
     def sub_input(self, msg_type, name: str, callback: Callable[[int, Dict[str, float]], None],
                   rejected: Optional[Callable[[Rejected], None]] = None):
-        """Subscription on the loop topic ``name`` whose ``callback`` gets the message
-        checked: ``callback(stamp_ns, values)`` as :func:`ibev_msgs_py.validate.decode`
-        (the nodes' rules) returns them.
+        """Subscription on the loop topic ``name`` whose ``callback`` gets each message
+        checked, never the message itself.
 
-        The bytes are read by this node's :class:`ibev_msgs_py.wire.WireDecoder`; those it
-        declines are deserialized by rclpy and go through ``validate.decode``. A rejected
-        message never reaches ``callback``: it goes to ``rejected(rej)`` if given, else
-        it is counted (``self.inputs.reject``, one warning per burst).
+        The bytes are read by this node's :class:`ibev_msgs_py.wire.WireDecoder` (the
+        nodes' strict rules); those it declines are deserialized by rclpy and checked by
+        :func:`ibev_msgs_py.validate.decode`, with the same result.
+
+        Parameters
+        ----------
+        msg_type : rosidl message class
+            The contract type of ``name``.
+        name : str
+            Contract (relative) topic name.
+        callback : callable(stamp_ns, values)
+            Gets what ``validate.decode`` returns for an accepted message.
+        rejected : callable(Rejected), optional
+            Gets a rejected message's :class:`~ibev_msgs_py.validate.Rejected` (its
+            ``stamp_ns`` is the message's stamp); default: counted by ``self.inputs``
+            (one warning per burst).
         """
         if self._wire is None:
             self._wire = WireDecoder(strict=True)
