@@ -197,7 +197,8 @@ def _joint_states(topic: str, f: Tuple[Any, ...], strict: bool):
     try:
         if strict and not 0 <= nsec < _NS:
             raise _bad_nanosec(topic, nsec)
-        keys = _joint_keys(names, topic)
+        last = _last_joint_keys  # _joint_keys' first test, inline (every step)
+        keys = last[1] if names is last[0] else _joint_keys(names, topic)
         if strict:
             _unique(names, topic)
         n_j = len(names)
