@@ -79,6 +79,10 @@ FSYNC_S = 2.0
 WORKER_WAIT_S = 60.0
 #: Seconds to keep trying to reach an external scheduler.
 CONNECT_TIMEOUT_S = 30.0
+#: Seconds for the forked local workers to join their scheduler (a busy machine).
+FORK_START_TIMEOUT_S = 120.0
+#: Seconds the forked local workers have to leave at the end before they are killed.
+FORK_STOP_TIMEOUT_S = 30.0
 
 #: The nested parts of a JSON line (not in CSV or Parquet, not in run_sweep's return).
 _NESTED = ("scenario", "vehicle_design", "vehicle_plant")
@@ -429,10 +433,30 @@ def default_jobs() -> int:
 
 
 @contextlib.contextmanager
-def connect(scheduler: Optional[str], jobs: Optional[int], note) -> Iterator[Tuple[Any, int]]:
-    """A Dask client and its worker threads: to ``scheduler``, or to a new LocalCluster of
-    ``jobs`` single-thread worker processes (closed on exit, workers included)."""
-    from distributed import Client, LocalCluster
+def connect(scheduler: Optional[str], jobs: Optional[int], note,
+            engine: str = "fast") -> Iterator[Tuple[Any, int]]:
+    """A Dask client and its worker threads, closed on exit (a local cluster's workers too).
+
+    Parameters
+    ----------
+    scheduler : str or None
+        ``tcp://HOST:PORT`` of a running scheduler; None: a local cluster of ``jobs``
+        single-thread workers, forked from this process (:func:`forked_cluster`) or, where
+        that cannot be done safely, spawned by a ``distributed.LocalCluster``
+        (:func:`spawned_cluster`; ``note`` says why).
+    jobs : int or None
+        Local worker processes (default: the usable cores).
+    note : callable(str)
+        Where a message for the user goes.
+    engine : {"fast", "reference"}
+        The engine of the runs, loaded in this process before forking.
+
+    Yields
+    ------
+    (distributed.Client, int)
+        The client and the number of worker threads.
+    """
+    from distributed import Client
     if scheduler:
         client = Client(scheduler, timeout=f"{CONNECT_TIMEOUT_S}s")
         try:
@@ -447,19 +471,294 @@ def connect(scheduler: Optional[str], jobs: Optional[int], note) -> Iterator[Tup
         return
     n = int(jobs or default_jobs())
     tracker_was_running = _resource_tracker_pid() is not None
+    try:
+        why = fork_unavailable()
+        if why is None:
+            warm_for_runs(engine)
+            why = fork_unavailable()  # an import could have started a thread
+        if why is None:
+            with forked_cluster(n, note) as client:
+                yield client, n
+        else:
+            note(f"sweep: local workers spawned, not forked: {why}")
+            with spawned_cluster(n) as client:
+                yield client, n
+    finally:
+        if not tracker_was_running:
+            _stop_resource_tracker()
+
+
+# ------------------------------------------------------------------------------------------
+# Local clusters
+# ------------------------------------------------------------------------------------------
+
+def fork_unavailable() -> Optional[str]:
+    """Why local workers cannot be forked from this process now; None when they can.
+
+    A forked child holds only the thread that forked it. Any other thread may have held a
+    lock at that moment (an event loop, a logging handler, an allocator), and the child then
+    waits on it forever; so this process must have no thread but the main one.
+    """
+    import multiprocessing
+    import threading
+    if not sys.platform.startswith("linux"):
+        return f"platform {sys.platform!r}; forked workers are made on Linux only"
+    if "fork" not in multiprocessing.get_all_start_methods():
+        return "the 'fork' start method is not available"
+    if threading.current_thread() is not threading.main_thread():
+        return f"called from thread {threading.current_thread().name!r}, not the main thread"
+    others = [t.name for t in threading.enumerate() if t is not threading.main_thread()]
+    if others:
+        return (f"{len(others)} thread(s) besides the main one run in this process "
+                f"({', '.join(sorted(others))}); forking needs the main thread alone")
+    return None
+
+
+def warm_for_runs(engine: str) -> None:
+    """Import and load in this process all that a run needs, so that a forked worker
+    starts its first task at once.
+
+    ``engine="fast"`` runs one short untimed run (``fastloop.warm_up``): it loads the
+    compiled loop and the kernels only the first run reaches (the estimation-error and
+    drive-quality ones, the report's provenance). ``distributed`` is imported here too.
+    """
+    import distributed  # noqa: F401 (inherited by the workers)
+    from ibev_energy.offline.scenario import import_cores
+    catalogue.accepted("engine", engine, ENGINES)
+    import_cores()
+    if engine == "fast":
+        from ibev_energy.offline import fastloop
+        fastloop.warm_up()
+
+
+@contextlib.contextmanager
+def spawned_cluster(n: int) -> Iterator[Any]:
+    """A ``distributed.LocalCluster`` of ``n`` single-thread worker processes started by
+    Dask (fresh interpreters: each imports and loads everything again), and its client."""
+    from distributed import Client, LocalCluster
     with _workers_ignore_sigint():
         cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
                                dashboard_address=None, silence_logs=logging.ERROR)
     try:
         client = Client(cluster)
         try:
-            yield client, n
+            yield client
         finally:
             client.close()
     finally:
         cluster.close()
-        if not tracker_was_running:
-            _stop_resource_tracker()
+
+
+@dataclasses.dataclass
+class ForkedWorker:
+    """One local worker forked from this process.
+
+    Attributes
+    ----------
+    process : multiprocessing.Process
+        The child (``process.pid``).
+    conn : multiprocessing.connection.Connection
+        This process's end of the child's pipe: the scheduler address goes down it; closing
+        it tells the worker to leave (as this process ending does).
+    """
+
+    process: Any
+    conn: Any
+
+
+@contextlib.contextmanager
+def forked_cluster(n: int, note) -> Iterator[Any]:
+    """``n`` single-thread workers forked from this (warm, single-threaded) process, a
+    scheduler in this process, and a client of it; all closed on exit.
+
+    The workers are forked first, while this process has one thread; then the scheduler
+    starts (its event loop thread) and its address goes down each worker's pipe. On exit,
+    however it comes (end, exception, KeyboardInterrupt), the client closes, every worker
+    is told to leave and joined (killed after :data:`FORK_STOP_TIMEOUT_S`), and then the
+    scheduler closes. A worker that dies during the sweep is replaced by a spawned one
+    (:func:`_replace_dead_workers`).
+
+    Yields
+    ------
+    distributed.Client
+    """
+    from distributed import Client, LocalCluster
+    workers = fork_workers(n)
+    cluster = client = None
+    try:
+        # no worker of its own (n_workers=0); its spec spawns replacements (scale)
+        cluster = LocalCluster(n_workers=0, threads_per_worker=1, processes=True,
+                               dashboard_address=None, silence_logs=logging.ERROR)
+        for w in workers:
+            w.conn.send(cluster.scheduler_address)
+        client = Client(cluster)
+        wait_for_forked_workers(client, workers, FORK_START_TIMEOUT_S)
+        with _replace_dead_workers(workers, cluster, note):
+            yield client
+    finally:
+        if client is not None:
+            client.close()
+        stop_forked_workers(workers, FORK_STOP_TIMEOUT_S)
+        if cluster is not None:
+            cluster.close()
+
+
+def fork_workers(n: int) -> List[ForkedWorker]:
+    """Fork ``n`` worker processes from this process (SIGINT ignored in them); each waits
+    for a scheduler address on its pipe (:func:`_forked_worker_main`)."""
+    import multiprocessing
+    if n < 1:
+        raise ValueError(f"n: {n!r}, accepted an integer >= 1")
+    ctx = multiprocessing.get_context("fork")
+    workers: List[ForkedWorker] = []
+    try:
+        with _workers_ignore_sigint():
+            for i in range(n):
+                reader, writer = ctx.Pipe(duplex=False)
+                # the child closes every write end it inherits, so that each worker sees
+                # the end of its pipe as soon as this process closes its end or dies
+                ends = [w.conn for w in workers] + [writer]
+                proc = ctx.Process(target=_forked_worker_main, args=(reader, ends, i),
+                                   name=f"ibev-sweep-worker-{i}", daemon=True)
+                proc.start()
+                reader.close()
+                workers.append(ForkedWorker(proc, writer))
+    except BaseException:
+        stop_forked_workers(workers, FORK_STOP_TIMEOUT_S)
+        raise
+    return workers
+
+
+def wait_for_forked_workers(client, workers: Sequence[ForkedWorker], timeout_s: float) -> None:
+    """Return once every forked worker has joined ``client``'s scheduler.
+
+    Raises
+    ------
+    RuntimeError
+        A worker ended first (its pid and exit code named), or ``timeout_s`` passed.
+    """
+    deadline = time.monotonic() + timeout_s
+    while True:
+        for w in workers:
+            if not w.process.is_alive():
+                raise RuntimeError(f"forked sweep worker pid {w.process.pid} ended with exit "
+                                   f"code {w.process.exitcode} before joining the scheduler")
+        left_s = deadline - time.monotonic()
+        if left_s <= 0:
+            raise RuntimeError(f"{len(client.nthreads())} of {len(workers)} forked sweep "
+                               f"workers joined the scheduler in {timeout_s:g} s")
+        try:  # in slices, to notice a worker that died meanwhile
+            client.wait_for_workers(len(workers), timeout=min(1.0, left_s))
+            return
+        except TimeoutError:
+            continue
+
+
+def stop_forked_workers(workers: Sequence[ForkedWorker], timeout_s: float) -> None:
+    """Tell every forked worker to leave, join each within ``timeout_s`` in all, and kill
+    (SIGKILL) and reap the ones still there."""
+    for w in workers:
+        w.conn.close()  # the end of its pipe: the worker closes itself
+    deadline = time.monotonic() + timeout_s
+    for w in workers:
+        w.process.join(max(0.0, deadline - time.monotonic()))
+    for w in workers:
+        if w.process.exitcode is None:
+            w.process.kill()
+            w.process.join()
+
+
+@contextlib.contextmanager
+def _replace_dead_workers(workers: Sequence[ForkedWorker], cluster, note) -> Iterator[None]:
+    """While the sweep runs, replace a forked worker that dies by one spawned through
+    ``cluster`` (a Nanny restarts that one in turn).
+
+    Without it the sweep could hang: Dask reschedules a dead worker's task, and with no
+    worker left it waits for one forever. A forked worker cannot be forked again now (this
+    process has threads); a spawned one is a fresh interpreter. A task that kills every
+    worker it lands on still ends as Dask's KilledWorker error after three deaths.
+    """
+    import threading
+    from multiprocessing.connection import wait
+    wake_r, wake_w = os.pipe()
+    pending = {w.process.sentinel: w for w in workers}
+
+    def watch() -> None:
+        while pending:
+            ready = wait(list(pending) + [wake_r])
+            if wake_r in ready:
+                return
+            for s in ready:
+                w = pending.pop(s)
+                note(f"sweep: forked worker pid {w.process.pid} ended (exit code "
+                     f"{w.process.exitcode}); a spawned worker takes its place")
+                cluster.scale(len(cluster.worker_spec) + 1)
+
+    watcher = threading.Thread(target=watch, name="ibev-sweep-worker-watch", daemon=True)
+    watcher.start()
+    try:
+        yield
+    finally:
+        os.write(wake_w, b"x")
+        watcher.join()
+        os.close(wake_r)
+        os.close(wake_w)
+
+
+def _forked_worker_main(conn, parent_ends, index: int) -> None:
+    """The forked child: wait for the scheduler address, serve as a single-thread worker
+    until told to stop (the end of ``conn``) or the scheduler closes, then leave with
+    ``os._exit`` (the parent's atexit handlers and finalizers are not this process's)."""
+    code = 1
+    try:
+        for end in parent_ends:
+            end.close()
+        try:
+            address = conn.recv()
+        except EOFError:  # the sweep ended before its scheduler was up
+            address = None
+        if address is not None:
+            _quiet_distributed_logs()
+            import asyncio
+            asyncio.run(_serve_until_stopped(address, conn, f"fork-{index}"))
+        code = 0
+    except BaseException:  # noqa: B036 (report whatever it is, then leave)
+        import traceback
+        traceback.print_exc()
+    finally:
+        for stream in (sys.stdout, sys.stderr):
+            try:
+                stream.flush()
+            except Exception:  # noqa: BLE001 (a closed or captured stream)
+                pass
+        os._exit(code)
+
+
+async def _serve_until_stopped(address: str, conn, name: str) -> None:
+    """Run a single-thread ``distributed.Worker`` of ``address`` until ``conn`` is readable
+    (a message or its end) or the worker closes (the scheduler went away)."""
+    import asyncio
+    from distributed import Worker
+    loop = asyncio.get_running_loop()
+    told = asyncio.Event()
+    loop.add_reader(conn.fileno(), told.set)
+    try:
+        async with Worker(address, nthreads=1, name=name, dashboard=False,
+                          death_timeout=FORK_START_TIMEOUT_S) as worker:
+            ends = [asyncio.ensure_future(worker.finished()), asyncio.ensure_future(told.wait())]
+            _, pending = await asyncio.wait(ends, return_when=asyncio.FIRST_COMPLETED)
+            for fut in pending:
+                fut.cancel()
+    finally:
+        loop.remove_reader(conn.fileno())
+
+
+def _quiet_distributed_logs() -> None:
+    """Errors only from ``distributed``'s log handlers (as ``LocalCluster(silence_logs=
+    logging.ERROR)`` does for its workers)."""
+    for handler in logging.getLogger("distributed").handlers:
+        if isinstance(handler, logging.StreamHandler):
+            handler.setLevel(logging.ERROR)
 
 
 @contextlib.contextmanager
@@ -501,8 +800,14 @@ def _progress_bar(total: int, initial: int, enabled: bool):
     if not enabled:
         return None
     from tqdm import tqdm
+
+    class Bar(tqdm):
+        # no monitor thread: local workers are forked after the bar starts, from a process
+        # with no thread but the main one (fork_unavailable)
+        monitor_interval = 0
+
     # runs/s always (tqdm's default turns a slow rate into s/run)
-    return tqdm(total=total, initial=initial, unit="run", file=sys.stderr, smoothing=0.1,
+    return Bar(total=total, initial=initial, unit="run", file=sys.stderr, smoothing=0.1,
                 dynamic_ncols=True, desc="sweep",
                 bar_format="{desc}: {percentage:3.0f}%|{bar}| {n_fmt}/{total_fmt} "
                            "[{elapsed}<{remaining}, {rate_noinv_fmt}]")
@@ -628,10 +933,10 @@ def _execute(todo, engine, code, scheduler, jobs, batch_s, journal, deliver, sce
              positions, note, bar, t0, state, total) -> None:
     """Submit the batches of ``todo`` and take in their results as they finish."""
     from distributed import as_completed
-    with connect(scheduler, jobs, note) as (client, threads):
+    with connect(scheduler, jobs, note, engine) as (client, threads):
         batches = plan_batches(todo, threads, batch_s)
         note(f"sweep: {len(todo)} runs in {len(batches)} tasks on "
-             f"{scheduler or f'a LocalCluster of {threads} worker(s)'}")
+             f"{scheduler or f'a local cluster of {threads} worker(s)'}")
         futures = {client.submit(run_batch, b, engine, code, pure=False): b for b in batches}
         for fut in as_completed(futures):
             batch = futures.pop(fut)
