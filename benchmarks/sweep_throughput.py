@@ -10,17 +10,26 @@ The sweep: ``--runs`` NEDC runs cycling through the six speed models (SMK-1, SMK
 IMK-1..4; Kalman filter, measurement noise, a seed per pass through the models). It is run
 three ways, and each is timed from the first run submitted to the last result written:
 
+* ``local`` (first, while this process has not loaded the compiled loop yet):
+  ``ibev_energy.offline.sweep.run_sweep`` with ``--jobs`` local single-thread workers. The
+  sweep loads the compiled loop in this process, forks its workers from it and starts a
+  scheduler; all of that is inside the time, as an ``ibev-sim --sweep`` pays it every time.
+  (Where forking is refused, ``run_sweep`` spawns a LocalCluster instead: then each worker's
+  start and first load are inside. The JSON's ``local_workers`` says which ran.)
 * ``serial``: ``run_scenario(sc, engine="fast")`` in a loop in this process, after one
   untimed warm-up (the compiled loop loaded);
-* ``local``: ``ibev_energy.offline.sweep.run_sweep`` on a fresh LocalCluster of ``--jobs``
-  single-thread worker processes (the cluster's start and the workers' first compiled-loop
-  load are inside the time: a sweep pays them every time);
 * ``scheduler``: ``run_sweep`` against ``dask scheduler`` and ``--jobs`` ``dask worker``
   processes on 127.0.0.1 started beforehand (their start is outside the time: they are a
   service that outlives sweeps; their first compiled-loop load is inside).
 
 Printed: runs/s of each and the ratio to serial, the peak RSS (VmHWM) of every worker, and
 whether the three agree on every energy bit for bit. The last line is one JSON object.
+
+The local workers' peak RSS is read by a watcher process (this script with
+``--watch-children PID``) that polls the direct children of this process: a thread here
+would make the sweep spawn its workers rather than fork them. A forked worker shares this
+process's pages until it writes them, and VmHWM counts the shared pages too, so its figure
+overstates what the worker adds.
 """
 
 from __future__ import annotations
@@ -29,8 +38,9 @@ import argparse
 import json
 import os
 import sys
+import select
+import subprocess
 import tempfile
-import threading
 import time
 from pathlib import Path
 
@@ -58,33 +68,62 @@ def peak_rss_mb(pid):
     return None
 
 
-class WorkerWatch(threading.Thread):
-    """Peak RSS of this process's LocalCluster workers (spawned children), polled until
-    stopped: they are gone when ``run_sweep`` returns."""
+class WorkerWatch:
+    """Peak RSS of this process's local sweep workers (its direct children), read by a
+    watcher process (:func:`watch_children`) until :meth:`stop`; they are gone when
+    ``run_sweep`` returns."""
 
     def __init__(self, period_s=0.2):
-        super().__init__(daemon=True)
-        self.period_s = period_s
-        self.peaks = {}
-        self._stop_evt = threading.Event()
-
-    def run(self):
-        import psutil
-        me = psutil.Process()
-        while not self._stop_evt.wait(self.period_s):
-            for child in me.children(recursive=True):
-                try:
-                    if "spawn_main" not in " ".join(child.cmdline()):
-                        continue
-                except psutil.Error:
-                    continue
-                mb = peak_rss_mb(child.pid)
-                if mb is not None:
-                    self.peaks[child.pid] = max(mb, self.peaks.get(child.pid, 0.0))
+        self.proc = subprocess.Popen(
+            [sys.executable, __file__, "--watch-children", str(os.getpid()),
+             "--period-s", str(period_s)],
+            stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+        ready = self.proc.stdout.readline()  # psutil imported: the watch has begun
+        if ready.strip() != "ready":
+            self.proc.kill()
+            self.proc.wait()
+            raise RuntimeError(f"the worker watcher did not start (it said {ready!r})")
 
     def stop(self):
-        self._stop_evt.set()
-        self.join()
+        """Peak RSS, MB, of every worker seen, in increasing order, and how they were made:
+        ``"forked"``, ``"spawned"``, ``"forked and spawned"`` or ``"none seen"``."""
+        out, _ = self.proc.communicate(timeout=START_TIMEOUT_S)  # its stdin ends: it stops
+        seen = json.loads(out.strip().splitlines()[-1])
+        kinds = sorted(set(seen["kind"].values()))
+        return sorted(seen["peak_mb"].values()), " and ".join(kinds) or "none seen"
+
+
+def watch_children(parent_pid, period_s):
+    """The watcher process: every ``period_s`` the VmHWM of each direct child of
+    ``parent_pid`` but itself and multiprocessing's resource tracker (forked workers carry
+    the parent's command line, spawned ones ``spawn_main``), until its stdin ends; then one
+    JSON line ``{"peak_mb": {pid: MB}, "kind": {pid: "forked" or "spawned"}}``."""
+    import psutil
+    parent = psutil.Process(parent_pid)
+    me = os.getpid()
+    peaks, kinds = {}, {}
+    print("ready", flush=True)
+    while True:
+        readable, _, _ = select.select([sys.stdin], [], [], period_s)
+        try:
+            children = parent.children()
+        except psutil.Error:  # the parent has gone
+            break
+        for child in children:
+            try:
+                cmd = " ".join(child.cmdline())
+            except psutil.Error:
+                continue
+            if child.pid == me or "resource_tracker" in cmd:
+                continue
+            mb = peak_rss_mb(child.pid)
+            if mb is not None:
+                pid = str(child.pid)
+                peaks[pid] = max(mb, peaks.get(pid, 0.0))
+                kinds[pid] = "spawned" if "spawn_main" in cmd else "forked"
+        if readable and not sys.stdin.read():
+            break
+    print(json.dumps({"peak_mb": peaks, "kind": kinds}), flush=True)
 
 
 def energies(rows):
@@ -104,13 +143,13 @@ def run_serial(scs):
 def run_local(scs, jobs, out):
     from ibev_energy.offline.sweep import run_sweep
     watch = WorkerWatch()
-    watch.start()
-    t0 = time.perf_counter()
     try:
+        t0 = time.perf_counter()
         rows = run_sweep(scs, out, jobs=jobs, quiet=True, progress=False)
+        took = time.perf_counter() - t0
     finally:
-        watch.stop()
-    return time.perf_counter() - t0, rows, sorted(watch.peaks.values())
+        peaks, kind = watch.stop()
+    return took, rows, peaks, kind
 
 
 def run_scheduler(scs, jobs, out, base):
@@ -152,7 +191,12 @@ def main(argv=None) -> int:
     ap.add_argument("--jobs", type=int, default=2, help="workers of both clusters (default 2)")
     ap.add_argument("--out", default=None, help="folder for the sweeps' outputs (default: "
                                                 "a temporary one, removed)")
+    ap.add_argument("--watch-children", type=int, default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--period-s", type=float, default=0.2, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
+    if args.watch_children is not None:
+        watch_children(args.watch_children, args.period_s)
+        return 0
     if args.runs < 1 or args.jobs < 1:
         ap.error("--runs and --jobs: accepted integers >= 1")
     tmp = None
@@ -164,8 +208,9 @@ def main(argv=None) -> int:
         base.mkdir(parents=True, exist_ok=True)
     try:
         scs = scenarios(args.runs)
+        # local first: its sweep loads the compiled loop in this process, as ibev-sim does
+        local_s, local_rows, local_rss, local_kind = run_local(scs, args.jobs, base / "local")
         serial_s, serial_rows = run_serial(scs)
-        local_s, local_rows, local_rss = run_local(scs, args.jobs, base / "local")
         sched_s, sched_rows, sched_rss = run_scheduler(scs, args.jobs, base / "scheduler",
                                                        base / "cluster")
     finally:
@@ -179,14 +224,15 @@ def main(argv=None) -> int:
         "scheduler_runs_per_s": n / sched_s,
         "ratio_local_vs_serial": serial_s / local_s,
         "ratio_scheduler_vs_serial": serial_s / sched_s,
-        "peak_rss_mb_local_workers": local_rss, "peak_rss_mb_scheduler_workers": sched_rss,
+        "local_workers": local_kind, "peak_rss_mb_local_workers": local_rss,
+        "peak_rss_mb_scheduler_workers": sched_rss,
         "failed": {"serial": 0,
                    "local": sum(1 for r in local_rows if r.get("error")),
                    "scheduler": sum(1 for r in sched_rows if r.get("error"))},
         "energies_equal": energies(serial_rows) == energies(local_rows) == energies(sched_rows),
         "cpu_count": os.cpu_count(),
     }
-    print(f"{n} NEDC runs, {args.jobs} workers")
+    print(f"{n} NEDC runs, {args.jobs} workers (local workers {local_kind})")
     for name in ("serial", "local", "scheduler"):
         ratio = "" if name == "serial" else \
             f"  ({res[f'ratio_{name}_vs_serial']:.2f} x serial)"

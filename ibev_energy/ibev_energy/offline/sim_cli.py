@@ -19,7 +19,7 @@ runs the plant on that vehicle parameter file, and the design on it too unless
 set fitted to the paper's printed matrices) runs its member of the plant's chemistry, a member
 (``paper_fit_leadacid``) runs as named.
 
-A sweep runs on Dask (``ibev_energy.offline.sweep``): a LocalCluster of ``--jobs`` processes, or the
+A sweep runs on Dask (``ibev_energy.offline.sweep``): a local cluster of ``--jobs`` processes, or the
 cluster of ``--scheduler``; ``--spec`` reads its runs from a sweep spec file
 (``ibev_energy.offline.sweep_spec``). Started again with the same ``--out`` it runs only what is not
 in that directory's journal yet.

@@ -2,9 +2,17 @@
 
 Where the runs go
 -----------------
-Without an address a sweep starts a ``distributed.LocalCluster`` on this machine (``jobs``
-worker processes, one thread each); with ``scheduler="tcp://HOST:PORT"`` it runs on that
-cluster (``dask scheduler`` plus any number of ``dask worker``). Runs are grouped into tasks
+Without an address a sweep starts a local cluster on this machine: ``jobs`` worker processes,
+one thread each, forked from this process once it has imported and loaded everything a run
+needs (:func:`warm_for_runs`), then a scheduler in this process (:func:`forked_cluster`). A
+forked worker starts its first task at once; a spawned one would first pay 2-3 s of CPU for
+imports and the compiled loop. Forking is safe only while this process has no thread but the
+main one (another thread may hold a lock that the child then waits on forever), so the
+workers are forked before the scheduler starts its event-loop thread; where a thread already
+runs, or off Linux, the sweep spawns a ``distributed.LocalCluster`` instead and says why
+(:func:`fork_unavailable`, :func:`spawned_cluster`). A forked worker that dies is replaced by
+a spawned one. With ``scheduler="tcp://HOST:PORT"`` a sweep runs on that cluster
+(``dask scheduler`` plus any number of ``dask worker``). Runs are grouped into tasks
 of consecutive grid runs, about :data:`BATCH_S` seconds of estimated work each and at least
 :data:`TASKS_PER_WORKER` tasks per worker thread: Dask's per-task cost (about 1 ms) is then
 below 1 % of even the shortest runs (a flat-cycle run is 0.1-0.3 s, mostly the
@@ -692,7 +700,11 @@ def _replace_dead_workers(workers: Sequence[ForkedWorker], cluster, note) -> Ite
                 w = pending.pop(s)
                 note(f"sweep: forked worker pid {w.process.pid} ended (exit code "
                      f"{w.process.exitcode}); a spawned worker takes its place")
-                cluster.scale(len(cluster.worker_spec) + 1)
+                try:
+                    cluster.scale(len(cluster.worker_spec) + 1)
+                except Exception as exc:  # the cluster is closing: nothing left to run
+                    note(f"sweep: no spawned worker in its place: {type(exc).__name__}: "
+                         f"{exc}")
 
     watcher = threading.Thread(target=watch, name="ibev-sweep-worker-watch", daemon=True)
     watcher.start()

@@ -113,7 +113,7 @@ class EnsembleConfig:
         file does not range).
     floor : {"nominal", "each"}
     scheduler : str or None
-        ``tcp://HOST:PORT`` of a Dask scheduler (default: a LocalCluster of ``jobs``).
+        ``tcp://HOST:PORT`` of a Dask scheduler (default: a local cluster of ``jobs``).
     jobs : int
     """
 
