@@ -8,7 +8,10 @@ left (``after``), the error it left with and the rows. MODE:
 * ``normal``: the sweep runs to its end;
 * ``raise`` / ``interrupt``: the second finished run raises RuntimeError / KeyboardInterrupt
   in this process (the sweep's main loop), as a bug or a Ctrl-C there would;
-* ``thread``: a thread of this process runs while the sweep starts (so it must not fork).
+* ``thread``: a thread of this process runs while the sweep starts (so it must not fork);
+* ``warm``: no sweep; ``sweep.connect`` starts the local cluster and each worker reports what
+  it holds before its first task (:func:`worker_state`); the JSON has ``workers`` and
+  ``notes`` then.
 """
 
 import json
@@ -21,7 +24,9 @@ from ibev_energy.offline import sweep
 from ibev_energy.offline.runner import Scenario
 from ibev_msgs_py import jsonio
 
-MODES = ("normal", "raise", "interrupt", "thread")
+MODES = ("normal", "raise", "interrupt", "thread", "warm")
+#: Modules that only a run (not an import of the cores) brings in.
+FIRST_RUN_MODULES = ("ibev_energy.metrics.estimation_error", "ibev_energy.offline.trace")
 
 
 def scenarios():
@@ -41,9 +46,30 @@ def children():
     return out
 
 
+def worker_state():
+    """On a worker: its pid and parent's, whether the compiled loop is loaded and the
+    modules of a first run imported."""
+    import os
+    from ibev_energy.offline import fastloop
+    return {"pid": os.getpid(), "ppid": os.getppid(),
+            "compiled_loop_loaded": fastloop._LOADED,
+            "first_run_modules": [m for m in FIRST_RUN_MODULES if m in sys.modules]}
+
+
+def warm() -> int:
+    notes = []
+    with sweep.connect(None, 2, notes.append) as (client, _):
+        workers = list(client.run(worker_state).values())
+    print(jsonio.dumps({"pid": psutil.Process().pid, "notes": notes, "workers": workers,
+                        "after": children()}, indent=None))
+    return 0
+
+
 def main(mode: str, out_dir: str) -> int:
     if mode not in MODES:
         raise SystemExit(f"mode: {mode!r}, accepted one of {', '.join(MODES)}")
+    if mode == "warm":
+        return warm()
     seen = {}
     real_append = sweep.Journal.append
 

@@ -109,6 +109,18 @@ def test_local_workers_are_forked_from_the_sweep_and_agree_bit_for_bit(tmp_path)
     _assert_equal_reports(res["rows"], _serial(_probe_scenarios()))
 
 
+def test_forked_workers_hold_the_compiled_loop_before_their_first_task(tmp_path):
+    res, err, left = _probe("warm", tmp_path)
+    assert res["notes"] == [], res["notes"]
+    assert len(res["workers"]) == 2
+    for w in res["workers"]:
+        assert w["ppid"] == res["pid"], w
+        assert w["compiled_loop_loaded"], w
+        assert w["first_run_modules"] == ["ibev_energy.metrics.estimation_error",
+                                          "ibev_energy.offline.trace"], w
+    assert res["after"] == [] and left == []
+
+
 @pytest.mark.parametrize("mode,error", [("raise", "RuntimeError"),
                                         ("interrupt", "KeyboardInterrupt")])
 def test_no_worker_outlives_a_sweep_that_stops_in_the_middle(tmp_path, mode, error):
