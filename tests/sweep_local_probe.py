@@ -5,7 +5,7 @@
 child processes as seen at the first finished run (``during``) and after ``run_sweep``
 left (``after``), the error it left with and the rows. MODE:
 
-* ``normal``: the sweep runs to its end;
+* ``normal``: the sweep runs to its end, with its progress bar (on stderr);
 * ``raise`` / ``interrupt``: the second finished run raises RuntimeError / KeyboardInterrupt
   in this process (the sweep's main loop), as a bug or a Ctrl-C there would;
 * ``thread``: a thread of this process runs while the sweep starts (so it must not fork);
@@ -90,7 +90,8 @@ def main(mode: str, out_dir: str) -> int:
         other.start()
     rows, error = [], ""
     try:
-        rows = sweep.run_sweep(scenarios(), out_dir, jobs=2, batch_s=0.0, progress=False)
+        rows = sweep.run_sweep(scenarios(), out_dir, jobs=2, batch_s=0.0,
+                               progress=mode == "normal")
     except (Exception, KeyboardInterrupt) as exc:
         error = type(exc).__name__
     finally:

@@ -506,6 +506,11 @@ def fork_unavailable() -> Optional[str]:
     A forked child holds only the thread that forked it. Any other thread may have held a
     lock at that moment (an event loop, a logging handler, an allocator), and the child then
     waits on it forever; so this process must have no thread but the main one.
+
+    Returns
+    -------
+    str or None
+        The reason (the platform, the missing start method, or the threads by name).
     """
     import multiprocessing
     import threading
@@ -529,6 +534,11 @@ def warm_for_runs(engine: str) -> None:
     ``engine="fast"`` runs one short untimed run (``fastloop.warm_up``): it loads the
     compiled loop and the kernels only the first run reaches (the estimation-error and
     drive-quality ones, the report's provenance). ``distributed`` is imported here too.
+
+    Parameters
+    ----------
+    engine : {"fast", "reference"}
+        The engine of the sweep's runs.
     """
     import distributed  # noqa: F401 (inherited by the workers)
     from ibev_energy.offline.scenario import import_cores
@@ -542,7 +552,17 @@ def warm_for_runs(engine: str) -> None:
 @contextlib.contextmanager
 def spawned_cluster(n: int) -> Iterator[Any]:
     """A ``distributed.LocalCluster`` of ``n`` single-thread worker processes started by
-    Dask (fresh interpreters: each imports and loads everything again), and its client."""
+    Dask (fresh interpreters: each imports and loads everything again), and its client.
+
+    Parameters
+    ----------
+    n : int
+        Worker processes.
+
+    Yields
+    ------
+    distributed.Client
+    """
     from distributed import Client, LocalCluster
     with _workers_ignore_sigint():
         cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
@@ -586,6 +606,13 @@ def forked_cluster(n: int, note) -> Iterator[Any]:
     scheduler closes. A worker that dies during the sweep is replaced by a spawned one
     (:func:`_replace_dead_workers`).
 
+    Parameters
+    ----------
+    n : int
+        Worker processes (one thread each).
+    note : callable(str)
+        Where a message for the user goes (a replaced worker).
+
     Yields
     ------
     distributed.Client
@@ -613,7 +640,19 @@ def forked_cluster(n: int, note) -> Iterator[Any]:
 
 def fork_workers(n: int) -> List[ForkedWorker]:
     """Fork ``n`` worker processes from this process (SIGINT ignored in them); each waits
-    for a scheduler address on its pipe (:func:`_forked_worker_main`)."""
+    for a scheduler address on its pipe (:func:`_forked_worker_main`).
+
+    Parameters
+    ----------
+    n : int
+        Workers to fork, >= 1. The caller checks first that forking is safe
+        (:func:`fork_unavailable`).
+
+    Returns
+    -------
+    list of ForkedWorker
+        Started; on an error here the ones already forked are stopped.
+    """
     import multiprocessing
     if n < 1:
         raise ValueError(f"n: {n!r}, accepted an integer >= 1")
@@ -640,6 +679,13 @@ def fork_workers(n: int) -> List[ForkedWorker]:
 def wait_for_forked_workers(client, workers: Sequence[ForkedWorker], timeout_s: float) -> None:
     """Return once every forked worker has joined ``client``'s scheduler.
 
+    Parameters
+    ----------
+    client : distributed.Client
+    workers : sequence of ForkedWorker
+    timeout_s : float
+        Seconds to wait in all.
+
     Raises
     ------
     RuntimeError
@@ -664,7 +710,14 @@ def wait_for_forked_workers(client, workers: Sequence[ForkedWorker], timeout_s: 
 
 def stop_forked_workers(workers: Sequence[ForkedWorker], timeout_s: float) -> None:
     """Tell every forked worker to leave, join each within ``timeout_s`` in all, and kill
-    (SIGKILL) and reap the ones still there."""
+    (SIGKILL) and reap the ones still there.
+
+    Parameters
+    ----------
+    workers : sequence of ForkedWorker
+    timeout_s : float
+        Seconds all the workers have, together, to leave by themselves.
+    """
     for w in workers:
         w.conn.close()  # the end of its pipe: the worker closes itself
     deadline = time.monotonic() + timeout_s
@@ -685,6 +738,14 @@ def _replace_dead_workers(workers: Sequence[ForkedWorker], cluster, note) -> Ite
     worker left it waits for one forever. A forked worker cannot be forked again now (this
     process has threads); a spawned one is a fresh interpreter. A task that kills every
     worker it lands on still ends as Dask's KilledWorker error after three deaths.
+
+    Parameters
+    ----------
+    workers : sequence of ForkedWorker
+    cluster : distributed.LocalCluster
+        The scheduler's cluster (no worker of its own); ``scale`` spawns the replacements.
+    note : callable(str)
+        Where the replacement is said.
     """
     import threading
     from multiprocessing.connection import wait
@@ -698,6 +759,8 @@ def _replace_dead_workers(workers: Sequence[ForkedWorker], cluster, note) -> Ite
                 return
             for s in ready:
                 w = pending.pop(s)
+                # the pipe closes a moment before the child can be reaped: wait for it
+                w.process.join()
                 note(f"sweep: forked worker pid {w.process.pid} ended (exit code "
                      f"{w.process.exitcode}); a spawned worker takes its place")
                 try:
@@ -720,7 +783,17 @@ def _replace_dead_workers(workers: Sequence[ForkedWorker], cluster, note) -> Ite
 def _forked_worker_main(conn, parent_ends, index: int) -> None:
     """The forked child: wait for the scheduler address, serve as a single-thread worker
     until told to stop (the end of ``conn``) or the scheduler closes, then leave with
-    ``os._exit`` (the parent's atexit handlers and finalizers are not this process's)."""
+    ``os._exit`` (the parent's atexit handlers and finalizers are not this process's).
+
+    Parameters
+    ----------
+    conn : multiprocessing.connection.Connection
+        The read end of this worker's pipe.
+    parent_ends : list of Connection
+        The write ends this child inherited (its own and the earlier workers'), closed here.
+    index : int
+        The worker's number (its name ``fork-<index>``).
+    """
     code = 1
     try:
         for end in parent_ends:
@@ -748,7 +821,17 @@ def _forked_worker_main(conn, parent_ends, index: int) -> None:
 
 async def _serve_until_stopped(address: str, conn, name: str) -> None:
     """Run a single-thread ``distributed.Worker`` of ``address`` until ``conn`` is readable
-    (a message or its end) or the worker closes (the scheduler went away)."""
+    (a message or its end) or the worker closes (the scheduler went away).
+
+    Parameters
+    ----------
+    address : str
+        The scheduler's address.
+    conn : multiprocessing.connection.Connection
+        The read end of this worker's pipe.
+    name : str
+        The worker's name on the scheduler.
+    """
     import asyncio
     from distributed import Worker
     loop = asyncio.get_running_loop()
@@ -820,9 +903,9 @@ def _progress_bar(total: int, initial: int, enabled: bool):
 
     # runs/s always (tqdm's default turns a slow rate into s/run)
     return Bar(total=total, initial=initial, unit="run", file=sys.stderr, smoothing=0.1,
-                dynamic_ncols=True, desc="sweep",
-                bar_format="{desc}: {percentage:3.0f}%|{bar}| {n_fmt}/{total_fmt} "
-                           "[{elapsed}<{remaining}, {rate_noinv_fmt}]")
+               dynamic_ncols=True, desc="sweep",
+               bar_format="{desc}: {percentage:3.0f}%|{bar}| {n_fmt}/{total_fmt} "
+                          "[{elapsed}<{remaining}, {rate_noinv_fmt}]")
 
 
 def run_sweep(scenarios: Sequence[Scenario], out_dir, jobs: Optional[int] = None,
