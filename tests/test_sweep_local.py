@@ -182,6 +182,8 @@ def test_ctrl_c_ends_the_sweep_and_its_forked_workers(tmp_path):
         assert _ended(child) == 130, child.describe()
         assert procs.group_members(child.pid) == [], child.describe()
         assert "interrupted; finished runs are kept" in child.stderr
+        # the workers ignored the signal: none died of it with a traceback
+        assert "Traceback" not in child.stderr, child.describe()
     finally:
         child.stop()
 
