@@ -286,6 +286,73 @@ def test_controller_never_commands_without_state_and_warns_once(ros_nodes, spin_
     assert cmds == [last] and not ctl.state_timed_out and ctl.state_timeouts == 1
 
 
+@pytest.mark.ros
+def test_controller_does_not_time_out_on_references_older_than_a_state_it_holds(ros_nodes,
+                                                                               spin_until):
+    """DDS delivers each topic on its own: under load a state can come while the references
+    of the steps before it are still arriving. Those references wait for nothing (their
+    states will not come after a newer one), so no state-timeout warning, however long;
+    step 20 is commanded once its reference comes. A reference newer than every state held
+    then does time out (the check is live). Inputs go straight to the node's handlers, so
+    no delivery timing is involved."""
+    import time
+
+    from geometry_msgs.msg import TwistStamped, Vector3Stamped
+    from sensor_msgs.msg import JointState
+
+    from ibev_controller.node import ControllerNode, ControllerNodeParams
+    from ibev_msgs_py import contract
+    from ibev_msgs_py.ros import make_executor, publish_start, topic_qos
+
+    class Law:
+        def step(self, x_hat, r):
+            return 0.1
+
+    ctx, made = ros_nodes
+    timeout_s = 0.3
+    ctl = ControllerNode(core=Law(), state_names=("v_mps",), speed_to_output=8.0,
+                         params=ControllerNodeParams(linear_model_path="-",
+                                                     state_timeout_s=timeout_s,
+                                                     time_mode="realtime",
+                                                     expected_subscribers=1), context=ctx)
+    import rclpy
+    drv = rclpy.create_node("driver", context=ctx)
+    made += [ctl, drv]
+    drv.start_pub = publish_start(drv, 0)
+    # the publishers and the subscriber the node waits for before it arms
+    drv.create_publisher(JointState, contract.ESTIMATE, topic_qos(contract.ESTIMATE))
+    drv.create_publisher(TwistStamped, contract.SPEED_REFERENCE,
+                         topic_qos(contract.SPEED_REFERENCE))
+    drv.create_subscription(Vector3Stamped, contract.COMMAND, lambda m: None,
+                            topic_qos(contract.COMMAND))
+    checks = []
+    check = ctl._check_state_timeout
+
+    def counted_check():  # the steady timer made at arming calls this
+        check()
+        checks.append(time.monotonic())
+
+    ctl._check_state_timeout = counted_check
+    ex = make_executor("single", context=ctx)
+    ex.add_node(ctl)
+    ex.add_node(drv)
+    spin_until(ex, lambda: ctl.armed, "the controller armed")
+    dt_ns = ctl.params.dt_ns
+    ctl._on_state(20 * dt_ns, {"v_mps": 1.0})
+    for j in range(20):
+        ctl._on_reference(j * dt_ns, {"speed_mps": 5.0})
+    held_s = time.monotonic()
+    spin_until(ex, lambda: sum(t - held_s > 3.0 * timeout_s for t in checks) >= 3,
+               "three timeout checks well past the timeout")
+    assert ctl.state_timeouts == 0 and not ctl.state_timed_out and ctl.steps == 0
+    ctl._on_reference(20 * dt_ns, {"speed_mps": 5.0})
+    assert ctl.steps == 1 and ctl.last_stamp == 20 * dt_ns
+    ctl._on_reference(21 * dt_ns, {"speed_mps": 5.0})  # waits for a state that does not come
+    spin_until(ex, lambda: ctl.state_timeouts == 1, "the warning for a reference that waits")
+    ex.shutdown()
+    assert ctl.state_timed_out and ctl.steps == 1
+
+
 # --------------------------------------------------------------------- run_cycle.sh
 @pytest.fixture(scope="module")
 def cycle_csv(tmp_path_factory):

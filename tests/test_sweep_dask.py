@@ -15,16 +15,15 @@ from pathlib import Path
 
 import pytest
 
-from ibev_energy.metrics.drive_quality import sweep_columns
-from ibev_energy.offline.scenario import REPORT_BLOCKS
 from ibev_msgs_py import procs
+
+from sweep_checks import assert_rows_equal_reports, serial_reports
 
 BIN = Path(sys.executable).parent
 #: A flat-cycle run is well under a second; a worker's first run loads the compiled loop.
 SWEEP_TIMEOUT_S = 600.0
 START_TIMEOUT_S = 180.0
 #: Report fields that must be equal bit for bit (everything but the wall clock).
-SKIP = {"wall_s"}
 
 
 def _wait_for(cond, what, timeout_s, children=()):
@@ -110,29 +109,6 @@ def _sim(args, tmp_path, name):
                        name=name, env=dict(os.environ, MPLBACKEND="Agg"))
 
 
-def _serial(scenarios):
-    from ibev_energy.offline.runner import run_scenario
-    from ibev_msgs_py.jsonio import json_safe
-    return [json_safe(run_scenario(sc, engine="fast").report) for sc in scenarios]
-
-
-def _assert_equal_reports(rows, reports):
-    assert len(rows) == len(reports)
-    for i, (row, rep) in enumerate(zip(rows, reports)):
-        assert row["error"] == "", row["error"]
-        for k, v in rep.items():
-            if k in SKIP:
-                continue
-            if k == "drive_quality":  # a row carries the block's figures as dq_ columns
-                for col, want in sweep_columns(v).items():
-                    assert row[col] == want, f"row {i} {col}: {row[col]!r} != {want!r}"
-                continue
-            if k in REPORT_BLOCKS:  # the other blocks stay in the run's JSON line
-                continue
-            # bit for bit: JSON keeps every double exactly (repr), NaN as null both sides
-            assert row[k] == v, f"row {i} {k}: {row[k]!r} != {v!r}"
-
-
 def _spec(tmp_path, text, name="spec.yaml"):
     path = tmp_path / name
     path.write_text(text)
@@ -163,7 +139,7 @@ def test_scheduler_sweep_equals_the_serial_sweep_bit_for_bit(dask_cluster, tmp_p
     assert [r["grid_index"] for r in rows] == list(range(len(scenarios)))
     assert [(r["model"], r["estimator"], r["seed"]) for r in rows] == [
         (sc.model, sc.estimator, sc.seed) for sc in scenarios]
-    _assert_equal_reports(rows, _serial(scenarios))
+    assert_rows_equal_reports(rows, serial_reports(scenarios))
     # both workers took part, and the JSON lines carry the resolved scenario and vehicles
     assert len({rec["worker"] for rec in _journal(out)}) == 2
     assert rows[0]["scenario"]["model"] == "IMK-1"
@@ -212,7 +188,7 @@ base:
     assert {r["worker"] for r in journal[done_before + 1:]} <= {
         dask_cluster.worker_address(dask_cluster.workers[1])}
     from ibev_energy.offline.sweep_spec import load_spec
-    _assert_equal_reports(rows, _serial(load_spec(spec).scenarios))
+    assert_rows_equal_reports(rows, serial_reports(load_spec(spec).scenarios))
 
 
 @pytest.mark.slow

@@ -16,9 +16,9 @@ from pathlib import Path
 
 import pytest
 
-from ibev_energy.metrics.drive_quality import sweep_columns
-from ibev_energy.offline.scenario import REPORT_BLOCKS
 from ibev_msgs_py import procs
+
+from sweep_checks import assert_rows_equal_reports, serial_reports
 
 pytestmark = pytest.mark.slow
 
@@ -29,7 +29,6 @@ BIN = Path(sys.executable).parent
 SWEEP_TIMEOUT_S = 600.0
 #: Seconds for workers whose sweep process was killed to leave by themselves.
 ORPHAN_TIMEOUT_S = 120.0
-SKIP = {"wall_s"}
 
 
 def _wait_for(cond, what, timeout_s, child=None):
@@ -61,28 +60,6 @@ def _probe(mode, tmp_path):
         child.stop()
 
 
-def _serial(scenarios):
-    from ibev_energy.offline.runner import run_scenario
-    from ibev_msgs_py.jsonio import json_safe
-    return [json_safe(run_scenario(sc, engine="fast").report) for sc in scenarios]
-
-
-def _assert_equal_reports(rows, reports):
-    assert len(rows) == len(reports)
-    for i, (row, rep) in enumerate(zip(rows, reports)):
-        assert row["error"] == "", row["error"]
-        for k, v in rep.items():
-            if k in SKIP:
-                continue
-            if k == "drive_quality":
-                for col, want in sweep_columns(v).items():
-                    assert row[col] == want, f"row {i} {col}: {row[col]!r} != {want!r}"
-                continue
-            if k in REPORT_BLOCKS:
-                continue
-            assert row[k] == v, f"row {i} {k}: {row[k]!r} != {v!r}"
-
-
 def _probe_scenarios():
     sys.path.insert(0, str(HERE))
     try:
@@ -106,7 +83,7 @@ def test_local_workers_are_forked_from_the_sweep_and_agree_bit_for_bit(tmp_path)
     _assert_forked(res)
     assert "spawned, not forked" not in err, err
     assert res["after"] == [] and left == []
-    _assert_equal_reports(res["rows"], _serial(_probe_scenarios()))
+    assert_rows_equal_reports(res["rows"], serial_reports(_probe_scenarios()))
 
 
 def test_forked_workers_hold_the_compiled_loop_before_their_first_task(tmp_path):
@@ -138,7 +115,7 @@ def test_a_thread_at_fork_time_makes_the_sweep_spawn_its_workers_and_say_so(tmp_
     spawned = [w for w in res["during"] if "spawn_main" in " ".join(w["cmdline"])]
     assert len(spawned) == 2, res["during"]
     assert res["after"] == [] and left == []
-    _assert_equal_reports(res["rows"], _serial(_probe_scenarios()))
+    assert_rows_equal_reports(res["rows"], serial_reports(_probe_scenarios()))
 
 
 NEDC_SPEC = """\

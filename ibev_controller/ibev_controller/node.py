@@ -38,9 +38,10 @@ the estimated-current trip with ``i_max_a``; ``standstill_mps`` (the hold) defau
 runner's ``ibev_controller.lqi.STANDSTILL_MPS``.
 
 No state, no command: the controller never commands without a state for the stamp. When
-references are pending but no state has come for ``state_timeout_s`` (wall clock, steady;
-e.g. the estimator died), it logs ONE warning that it stops commanding, and one info line
-when states come again. The plant's watchdog then applies its safe command.
+references newer than every state it holds are pending but no state has come for
+``state_timeout_s`` (wall clock, steady; e.g. the estimator died), it logs ONE warning that
+it stops commanding, and one info line when states come again. References older than a
+state held (late ones, whose states never came) wait for nothing and are not counted. The plant's watchdog then applies its safe command.
 """
 
 from __future__ import annotations
@@ -302,9 +303,12 @@ class ControllerNode(IbevNode):
         """Steady timer: ONE warning when references wait but no state came for the timeout."""
         if self.state_timed_out or self._state_seen_s is None:
             return
-        if not any(s > self.last_stamp for s in self.refs):
+        # a reference older than a state already held waits for nothing: that state came,
+        # and one estimator's states arrive in order (its own may never come)
+        answered_s = max(self.states, default=self.last_stamp)
+        if not any(s > max(self.last_stamp, answered_s) for s in self.refs):
             self._ref_wait_s = None
-            return  # no reference waiting: nothing to command
+            return  # no reference waiting for a state: nothing to command
         now = time.monotonic()
         if self._ref_wait_s is None:
             self._ref_wait_s = now
