@@ -136,3 +136,14 @@ def imk1_linear_model(tmp_path_factory):
     path = tmp_path_factory.mktemp("imk1_linear_model") / "linear_model.json"
     path.write_text(json.dumps(linearize("IMK-1").to_dict()))
     return path
+
+
+@pytest.fixture(scope="session")
+def sweep_checks():
+    """``tests/sweep_checks.py``: a sweep's rows against the same runs made serially."""
+    import importlib.util
+    path = Path(__file__).resolve().parent / "sweep_checks.py"
+    spec = importlib.util.spec_from_file_location("ibev_tests_sweep_checks", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module

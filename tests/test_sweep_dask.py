@@ -17,8 +17,6 @@ import pytest
 
 from ibev_msgs_py import procs
 
-from sweep_checks import assert_rows_equal_reports, serial_reports
-
 BIN = Path(sys.executable).parent
 #: A flat-cycle run is well under a second; a worker's first run loads the compiled loop.
 SWEEP_TIMEOUT_S = 600.0
@@ -127,7 +125,8 @@ base:
 
 
 @pytest.mark.slow
-def test_scheduler_sweep_equals_the_serial_sweep_bit_for_bit(dask_cluster, tmp_path):
+def test_scheduler_sweep_equals_the_serial_sweep_bit_for_bit(dask_cluster, tmp_path,
+                                                             sweep_checks):
     from ibev_energy.offline.sweep_spec import load_spec
     spec = _spec(tmp_path, SMALL_SPEC)
     out = tmp_path / "out"
@@ -139,7 +138,7 @@ def test_scheduler_sweep_equals_the_serial_sweep_bit_for_bit(dask_cluster, tmp_p
     assert [r["grid_index"] for r in rows] == list(range(len(scenarios)))
     assert [(r["model"], r["estimator"], r["seed"]) for r in rows] == [
         (sc.model, sc.estimator, sc.seed) for sc in scenarios]
-    assert_rows_equal_reports(rows, serial_reports(scenarios))
+    sweep_checks.assert_rows_equal_reports(rows, sweep_checks.serial_reports(scenarios))
     # both workers took part, and the JSON lines carry the resolved scenario and vehicles
     assert len({rec["worker"] for rec in _journal(out)}) == 2
     assert rows[0]["scenario"]["model"] == "IMK-1"
@@ -150,7 +149,7 @@ def test_scheduler_sweep_equals_the_serial_sweep_bit_for_bit(dask_cluster, tmp_p
 
 
 @pytest.mark.slow
-def test_a_worker_killed_mid_sweep_costs_only_time(dask_cluster, tmp_path):
+def test_a_worker_killed_mid_sweep_costs_only_time(dask_cluster, tmp_path, sweep_checks):
     # NEDC runs (about 0.5 s each): the kill lands while most of the sweep is still to run
     spec = _spec(tmp_path, """\
 axes:
@@ -188,7 +187,8 @@ base:
     assert {r["worker"] for r in journal[done_before + 1:]} <= {
         dask_cluster.worker_address(dask_cluster.workers[1])}
     from ibev_energy.offline.sweep_spec import load_spec
-    assert_rows_equal_reports(rows, serial_reports(load_spec(spec).scenarios))
+    serial = sweep_checks.serial_reports(load_spec(spec).scenarios)
+    sweep_checks.assert_rows_equal_reports(rows, serial)
 
 
 @pytest.mark.slow

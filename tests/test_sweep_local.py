@@ -18,8 +18,6 @@ import pytest
 
 from ibev_msgs_py import procs
 
-from sweep_checks import assert_rows_equal_reports, serial_reports
-
 pytestmark = pytest.mark.slow
 
 HERE = Path(__file__).resolve().parent
@@ -77,13 +75,15 @@ def _assert_forked(res):
         assert w["ppid"] == res["pid"] and w["cmdline"] == res["cmdline"], w
 
 
-def test_local_workers_are_forked_from_the_sweep_and_agree_bit_for_bit(tmp_path):
+def test_local_workers_are_forked_from_the_sweep_and_agree_bit_for_bit(tmp_path,
+                                                                      sweep_checks):
     res, err, left = _probe("normal", tmp_path)
     assert res["error"] == "", err
     _assert_forked(res)
     assert "spawned, not forked" not in err, err
     assert res["after"] == [] and left == []
-    assert_rows_equal_reports(res["rows"], serial_reports(_probe_scenarios()))
+    serial = sweep_checks.serial_reports(_probe_scenarios())
+    sweep_checks.assert_rows_equal_reports(res["rows"], serial)
 
 
 def test_forked_workers_hold_the_compiled_loop_before_their_first_task(tmp_path):
@@ -107,7 +107,8 @@ def test_no_worker_outlives_a_sweep_that_stops_in_the_middle(tmp_path, mode, err
     assert res["after"] == [] and left == [], (res["after"], left)
 
 
-def test_a_thread_at_fork_time_makes_the_sweep_spawn_its_workers_and_say_so(tmp_path):
+def test_a_thread_at_fork_time_makes_the_sweep_spawn_its_workers_and_say_so(tmp_path,
+                                                                            sweep_checks):
     res, err, left = _probe("thread", tmp_path)
     assert res["error"] == "", err
     assert ("local workers spawned, not forked: 1 thread(s) besides the main one run in "
@@ -115,7 +116,8 @@ def test_a_thread_at_fork_time_makes_the_sweep_spawn_its_workers_and_say_so(tmp_
     spawned = [w for w in res["during"] if "spawn_main" in " ".join(w["cmdline"])]
     assert len(spawned) == 2, res["during"]
     assert res["after"] == [] and left == []
-    assert_rows_equal_reports(res["rows"], serial_reports(_probe_scenarios()))
+    serial = sweep_checks.serial_reports(_probe_scenarios())
+    sweep_checks.assert_rows_equal_reports(res["rows"], serial)
 
 
 NEDC_SPEC = """\
