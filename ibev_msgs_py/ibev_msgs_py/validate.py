@@ -178,174 +178,145 @@ def _joint_field(topic: str, label: str, arr: Tuple[float, ...], n_j: int):
     return (math.nan,) * n_j
 
 
+def _rule(check: Callable[[str, Tuple[Any, ...], bool], Dict[str, float]]):
+    """A topic's rule ``(topic, fields, strict) -> (stamp_ns, values)`` from its value check.
+
+    Every field tuple starts with ``(sec, nanosec)``: the stamp, the strict nanosecond check
+    and the stamp carried by a rejection are written here once.
+    """
+    def rule(topic: str, f: Tuple[Any, ...], strict: bool) -> Tuple[int, Dict[str, float]]:
+        nsec = f[1]
+        stamp = f[0] * _NS + nsec
+        try:
+            if strict and not 0 <= nsec < _NS:
+                raise _bad_nanosec(topic, nsec)
+            return stamp, check(topic, f, strict)
+        except Rejected as rej:
+            rej.stamp_ns = stamp
+            raise
+    rule.__name__ = rule.__qualname__ = check.__name__
+    return rule
+
+
+@_rule
 def _stamp_only(topic: str, f: Tuple[Any, ...], strict: bool):
-    sec, nsec = f
-    stamp = sec * _NS + nsec
-    try:
-        if strict and not 0 <= nsec < _NS:
-            raise _bad_nanosec(topic, nsec)
-        return stamp, {}
-    except Rejected as rej:
-        rej.stamp_ns = stamp
-        raise
+    return {}
 
 
+@_rule
 def _joint_states(topic: str, f: Tuple[Any, ...], strict: bool):
     # the layout of convert.joint_states_from_msg (an empty field = not measured, NaN)
-    sec, nsec, names, pos, vel, eff = f
-    stamp = sec * _NS + nsec
-    try:
-        if strict and not 0 <= nsec < _NS:
-            raise _bad_nanosec(topic, nsec)
-        last = _last_joint_keys  # _joint_keys' first test, inline (every step)
-        keys = last[1] if names is last[0] else _joint_keys(names, topic)
-        if strict:
-            _unique(names, topic)
-        n_j = len(names)
-        if len(pos) != n_j:
-            pos = _joint_field(topic, "position", pos, n_j)
-        if len(vel) != n_j:
-            vel = _joint_field(topic, "velocity", vel, n_j)
-        if len(eff) != n_j:
-            eff = _joint_field(topic, "effort", eff, n_j)
-        vals: Dict[str, float] = {}
-        for (n, ka, ko, kt, nan_ok), a, o, t in zip(keys, pos, vel, eff):
-            # NaN = not measured (contract); only the motor velocity (the output y) is required
-            if not _ANGLE_LO <= a <= _ANGLE_HI:
-                a = check_value(a, "angle_rad", f"{n}.position", True)
-            if not _OMEGA_LO <= o <= _OMEGA_HI:
-                o = check_value(o, "omega_radps", f"{n}.velocity", allow_nan=nan_ok)
-            if not _TORQUE_LO <= t <= _TORQUE_HI:
-                t = check_value(t, "torque_nm", f"{n}.effort", True)
-            vals[ka] = a
-            vals[ko] = o
-            vals[kt] = t
-        return stamp, vals
-    except Rejected as rej:
-        rej.stamp_ns = stamp
-        raise
+    _, _, names, pos, vel, eff = f
+    last = _last_joint_keys  # _joint_keys' first test, inline (every step)
+    keys = last[1] if names is last[0] else _joint_keys(names, topic)
+    if strict:
+        _unique(names, topic)
+    n_j = len(names)
+    if len(pos) != n_j:
+        pos = _joint_field(topic, "position", pos, n_j)
+    if len(vel) != n_j:
+        vel = _joint_field(topic, "velocity", vel, n_j)
+    if len(eff) != n_j:
+        eff = _joint_field(topic, "effort", eff, n_j)
+    vals: Dict[str, float] = {}
+    for (n, ka, ko, kt, nan_ok), a, o, t in zip(keys, pos, vel, eff):
+        # NaN = not measured (contract); only the motor velocity (the output y) is required
+        if not _ANGLE_LO <= a <= _ANGLE_HI:
+            a = check_value(a, "angle_rad", f"{n}.position", True)
+        if not _OMEGA_LO <= o <= _OMEGA_HI:
+            o = check_value(o, "omega_radps", f"{n}.velocity", allow_nan=nan_ok)
+        if not _TORQUE_LO <= t <= _TORQUE_HI:
+            t = check_value(t, "torque_nm", f"{n}.effort", True)
+        vals[ka] = a
+        vals[ko] = o
+        vals[kt] = t
+    return vals
 
 
+@_rule
 def _labelled(topic: str, f: Tuple[Any, ...], strict: bool):
     # the layout of convert.labelled_from_msg, read without numpy (this runs every step)
-    sec, nsec, names, values, variances, _ = f
-    stamp = sec * _NS + nsec
-    try:
-        if strict and not 0 <= nsec < _NS:
-            raise _bad_nanosec(topic, nsec)
-        if len(values) != len(names):
-            raise Rejected("length", f"{topic}: labelled vector has {len(names)} names but "
-                           f"{len(values)} positions")
-        if variances and len(variances) != len(names):
-            raise Rejected("length", f"{topic}: labelled vector has {len(names)} names but "
-                           f"{len(variances)} variances")
-        if strict:
-            _unique(names, topic)
-        lo, hi = _LABEL_LO, _LABEL_HI
-        if values:
-            s = sum(values)  # finite only if every value is: then min and max decide
-            if not (s - s == 0.0 and lo <= min(values) and max(values) <= hi):
-                # the paper forms J* of plant/energy are NaN where undefined (J4 of the simple
-                # models)
-                nan_ok = "J" if topic == contract.PLANT_ENERGY else None
-                for n, p in zip(names, values):
-                    if not lo <= p <= hi and not (p != p and nan_ok and n.startswith(nan_ok)):
-                        check_value(p, "labelled", f"{topic}[{n}]")  # raises: the reason
-        if variances:
-            s = sum(variances)
-            if not (s - s == 0.0 and lo <= min(variances) and max(variances) <= hi):
-                for n, v in zip(names, variances):
-                    check_value(v, "labelled", f"{topic} variance[{n}]")
-        return stamp, dict(zip(names, values))
-    except Rejected as rej:
-        rej.stamp_ns = stamp
-        raise
+    _, _, names, values, variances, _ = f
+    if len(values) != len(names):
+        raise Rejected("length", f"{topic}: labelled vector has {len(names)} names but "
+                       f"{len(values)} positions")
+    if variances and len(variances) != len(names):
+        raise Rejected("length", f"{topic}: labelled vector has {len(names)} names but "
+                       f"{len(variances)} variances")
+    if strict:
+        _unique(names, topic)
+    lo, hi = _LABEL_LO, _LABEL_HI
+    if values:
+        s = sum(values)  # finite only if every value is: then min and max decide
+        if not (s - s == 0.0 and lo <= min(values) and max(values) <= hi):
+            # the paper forms J* of plant/energy are NaN where undefined (J4 of the simple
+            # models)
+            nan_ok = "J" if topic == contract.PLANT_ENERGY else None
+            for n, p in zip(names, values):
+                if not lo <= p <= hi and not (p != p and nan_ok and n.startswith(nan_ok)):
+                    check_value(p, "labelled", f"{topic}[{n}]")  # raises: the reason
+    if variances:
+        s = sum(variances)
+        if not (s - s == 0.0 and lo <= min(variances) and max(variances) <= hi):
+            for n, v in zip(names, variances):
+                check_value(v, "labelled", f"{topic} variance[{n}]")
+    return dict(zip(names, values))
 
 
+@_rule
 def _battery(topic: str, f: Tuple[Any, ...], strict: bool):
-    sec, nsec, voltage, temp, current, charge, soc = f
-    stamp = sec * _NS + nsec
-    try:
-        if strict and not 0 <= nsec < _NS:
-            raise _bad_nanosec(topic, nsec)
-        i_b = -current  # the ROS sign flipped to the paper sign (convert.battery_from_msg)
-        if not _VOLTAGE_LO <= voltage <= _VOLTAGE_HI:
-            check_value(voltage, "voltage_v", "voltage")
-        if not _CURRENT_LO <= i_b <= _CURRENT_HI:
-            check_value(i_b, "current_a", "current")
-        if not _SOC_LO <= soc <= _SOC_HI:
-            check_value(soc, "soc_frac", "percentage")
-        if not _TEMP_LO <= temp <= _TEMP_HI:
-            temp = check_value(temp, "temp_c", "temperature", allow_nan=True)
-        if not _CHARGE_LO <= charge <= _CHARGE_HI:
-            charge = check_value(charge, "charge_ah", "charge", allow_nan=True)
-        return stamp, {"v_b_v": voltage, "i_b_a": i_b, "soc_frac": soc,
-                                  "temp_c": temp, "charge_ah": charge}
-    except Rejected as rej:
-        rej.stamp_ns = stamp
-        raise
+    _, _, voltage, temp, current, charge, soc = f
+    i_b = -current  # the ROS sign flipped to the paper sign (convert.battery_from_msg)
+    if not _VOLTAGE_LO <= voltage <= _VOLTAGE_HI:
+        check_value(voltage, "voltage_v", "voltage")
+    if not _CURRENT_LO <= i_b <= _CURRENT_HI:
+        check_value(i_b, "current_a", "current")
+    if not _SOC_LO <= soc <= _SOC_HI:
+        check_value(soc, "soc_frac", "percentage")
+    if not _TEMP_LO <= temp <= _TEMP_HI:
+        temp = check_value(temp, "temp_c", "temperature", allow_nan=True)
+    if not _CHARGE_LO <= charge <= _CHARGE_HI:
+        charge = check_value(charge, "charge_ah", "charge", allow_nan=True)
+    return {"v_b_v": voltage, "i_b_a": i_b, "soc_frac": soc, "temp_c": temp,
+            "charge_ah": charge}
 
 
+@_rule
 def _motor(topic: str, f: Tuple[Any, ...], strict: bool):
-    sec, nsec, i_m, v_m, v_b = f
-    stamp = sec * _NS + nsec
-    try:
-        if strict and not 0 <= nsec < _NS:
-            raise _bad_nanosec(topic, nsec)
-        if not (_CURRENT_LO <= i_m <= _CURRENT_HI and _VOLTAGE_LO <= v_m <= _VOLTAGE_HI
-                and _VOLTAGE_LO <= v_b <= _VOLTAGE_HI):
-            check_value(i_m, "current_a", "vector.x (i_m)")
-            check_value(v_m, "voltage_v", "vector.y (V_m)")
-            check_value(v_b, "voltage_v", "vector.z (V_b)")
-        return stamp, {"i_m_a": i_m, "v_m_v": v_m, "v_b_v": v_b}
-    except Rejected as rej:
-        rej.stamp_ns = stamp
-        raise
+    _, _, i_m, v_m, v_b = f
+    if not (_CURRENT_LO <= i_m <= _CURRENT_HI and _VOLTAGE_LO <= v_m <= _VOLTAGE_HI
+            and _VOLTAGE_LO <= v_b <= _VOLTAGE_HI):
+        check_value(i_m, "current_a", "vector.x (i_m)")
+        check_value(v_m, "voltage_v", "vector.y (V_m)")
+        check_value(v_b, "voltage_v", "vector.z (V_b)")
+    return {"i_m_a": i_m, "v_m_v": v_m, "v_b_v": v_b}
 
 
+@_rule
 def _command(topic: str, f: Tuple[Any, ...], strict: bool):
-    sec, nsec, u_c, u_unsat, x_i = f
-    stamp = sec * _NS + nsec
-    try:
-        if strict and not 0 <= nsec < _NS:
-            raise _bad_nanosec(topic, nsec)
-        if not (_DUTY_LO <= u_c <= _DUTY_HI and _LABEL_LO <= u_unsat <= _LABEL_HI
-                and _LABEL_LO <= x_i <= _LABEL_HI):
-            check_value(u_c, "duty", "vector.x (u_c)")
-            check_value(u_unsat, "labelled", "vector.y (unsaturated)")
-            check_value(x_i, "labelled", "vector.z (integrator)")
-        return stamp, {"u_c": u_c, "u_unsat": u_unsat, "x_i": x_i}
-    except Rejected as rej:
-        rej.stamp_ns = stamp
-        raise
+    _, _, u_c, u_unsat, x_i = f
+    if not (_DUTY_LO <= u_c <= _DUTY_HI and _LABEL_LO <= u_unsat <= _LABEL_HI
+            and _LABEL_LO <= x_i <= _LABEL_HI):
+        check_value(u_c, "duty", "vector.x (u_c)")
+        check_value(u_unsat, "labelled", "vector.y (unsaturated)")
+        check_value(x_i, "labelled", "vector.z (integrator)")
+    return {"u_c": u_c, "u_unsat": u_unsat, "x_i": x_i}
 
 
+@_rule
 def _grade(topic: str, f: Tuple[Any, ...], strict: bool):
-    sec, nsec, g = f[0], f[1], f[2]
-    stamp = sec * _NS + nsec
-    try:
-        if strict and not 0 <= nsec < _NS:
-            raise _bad_nanosec(topic, nsec)
-        if not _GRADE_LO <= g <= _GRADE_HI:
-            check_value(g, "grade_frac", "vector.x (grade)")
-        return stamp, {"grade_frac": g}
-    except Rejected as rej:
-        rej.stamp_ns = stamp
-        raise
+    g = f[2]
+    if not _GRADE_LO <= g <= _GRADE_HI:
+        check_value(g, "grade_frac", "vector.x (grade)")
+    return {"grade_frac": g}
 
 
+@_rule
 def _speed(topic: str, f: Tuple[Any, ...], strict: bool):
-    sec, nsec, v = f
-    stamp = sec * _NS + nsec
-    try:
-        if strict and not 0 <= nsec < _NS:
-            raise _bad_nanosec(topic, nsec)
-        if not _SPEED_LO <= v <= _SPEED_HI:
-            check_value(v, "speed_mps", "twist.linear.x")
-        return stamp, {"speed_mps": v}
-    except Rejected as rej:
-        rej.stamp_ns = stamp
-        raise
+    _, _, v = f
+    if not _SPEED_LO <= v <= _SPEED_HI:
+        check_value(v, "speed_mps", "twist.linear.x")
+    return {"speed_mps": v}
 
 
 #: topic -> rule(topic, fields, strict) -> (stamp_ns, values)
