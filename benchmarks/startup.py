@@ -5,13 +5,15 @@ Run from the repository root::
 
     .venv/bin/python benchmarks/startup.py [--repeats 5] [--model IMK-1] [--cycle wltc3b]
 
-Each round starts, in turn, ``python -c pass`` (the interpreter alone) and
-``ibev-sim --model M --cycle C --json`` (the whole run: imports, numba-cache load,
-linearization, design, the closed loop, the JSON). The run's own ``wall_s`` (set-up and loop
-inside the process) comes from its JSON; the start-up overhead is whole process minus that.
-Figures are medians over the rounds, with min and max; the ratio whole/run is taken round by
-round. One more run under ``-X importtime`` lists the costliest imports (cumulative), so a
-regression names its module.
+Each round starts, in turn, ``python -c pass`` (the interpreter alone),
+``ibev-sim --model M --cycle C --json`` (the whole run: imports, numba-cache load, the built
+set-up from the set-up cache, the closed loop, the JSON) and the same with
+``IBEV_SETUP_CACHE=0`` (linearization and design in the process, as on a first run). The
+run's own ``wall_s`` (set-up and loop inside the process) comes from its JSON; the start-up
+overhead is whole process minus that. Figures are medians over the rounds, with min and max;
+the ratios are taken round by round. The set-up cache is a fresh temporary folder, filled by
+the warm-up run. One more run under ``-X importtime`` lists the costliest imports
+(cumulative), so a regression names its module.
 
 Target: the whole process within 1.5 s of the run's own time on this machine.
 The last line printed is one JSON object.
@@ -26,6 +28,7 @@ import resource
 import statistics
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -40,9 +43,9 @@ def _sim_command(model: str, cycle: str) -> list:
     return [sys.executable, str(script), "--model", model, "--cycle", cycle, "--json"]
 
 
-def _timed(cmd: list, timeout_s: float) -> tuple:
+def _timed(cmd: list, timeout_s: float, env=None) -> tuple:
     t0 = time.perf_counter()
-    out = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout_s)
+    out = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout_s, env=env)
     wall_s = time.perf_counter() - t0
     if out.returncode != 0:
         raise SystemExit(f"{' '.join(cmd)} exited {out.returncode}:\n{out.stderr[-2000:]}")
@@ -81,17 +84,25 @@ def main(argv=None) -> int:
 
     sim = _sim_command(args.model, args.cycle)
     load_before = list(os.getloadavg())
-    _timed(sim, args.timeout_s)  # warm-up: file cache and numba cache, not counted
-    interp_s, whole_s, run_s, ratio = [], [], [], []
-    for i in range(args.repeats):
-        interp_s.append(_timed([sys.executable, "-c", "pass"], args.timeout_s)[0])
-        w, out = _timed(sim, args.timeout_s)
-        r = float(json.loads(out)["wall_s"])
-        whole_s.append(w)
-        run_s.append(r)
-        ratio.append(w / r)
-        print(f"round {i + 1}/{args.repeats}: whole process {w:.3f} s, run {r:.3f} s, "
-              f"interpreter {interp_s[-1]:.3f} s", file=sys.stderr, flush=True)
+    with tempfile.TemporaryDirectory(prefix="ibev-startup-") as cache:
+        env = dict(os.environ, IBEV_CACHE_DIR=cache, IBEV_SETUP_CACHE="1")
+        cold_env = dict(env, IBEV_SETUP_CACHE="0")
+        _timed(sim, args.timeout_s, env)  # warm-up: file, numba and set-up caches; not counted
+        interp_s, whole_s, run_s, ratio, cold_s, cold_run_s, vs_cold = [], [], [], [], [], [], []
+        for i in range(args.repeats):
+            interp_s.append(_timed([sys.executable, "-c", "pass"], args.timeout_s)[0])
+            w, out = _timed(sim, args.timeout_s, env)
+            r = float(json.loads(out)["wall_s"])
+            c, out = _timed(sim, args.timeout_s, cold_env)
+            cold_s.append(c)
+            cold_run_s.append(float(json.loads(out)["wall_s"]))
+            whole_s.append(w)
+            run_s.append(r)
+            ratio.append(w / r)
+            vs_cold.append(w / c)
+            print(f"round {i + 1}/{args.repeats}: whole process {w:.3f} s, run {r:.3f} s, "
+                  f"without the set-up cache {c:.3f} s, interpreter {interp_s[-1]:.3f} s",
+                  file=sys.stderr, flush=True)
     overhead_s = [w - r for w, r in zip(whole_s, run_s)]
     imports = top_imports(sim, 8, args.timeout_s)
     peak_mib = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024.0
@@ -101,7 +112,10 @@ def main(argv=None) -> int:
     print(f"{'figure':34s} {'median':>8s} {'min':>8s} {'max':>8s}")
     for name, xs in (("whole process, s", whole_s), ("run (its JSON wall_s), s", run_s),
                      ("start-up overhead, s", overhead_s),
-                     ("interpreter alone, s", interp_s), ("whole / run", ratio)):
+                     ("interpreter alone, s", interp_s), ("whole / run", ratio),
+                     ("whole, no set-up cache, s", cold_s),
+                     ("run, no set-up cache, s", cold_run_s),
+                     ("whole / whole without cache", vs_cold)):
         s = _stats(xs)
         print(f"{name:34s} {s['median']:8.3f} {s['min']:8.3f} {s['max']:8.3f}")
     met = statistics.median(overhead_s) <= OVERHEAD_TARGET_S
@@ -114,7 +128,9 @@ def main(argv=None) -> int:
         "model": args.model, "cycle": args.cycle, "repeats": args.repeats,
         "whole_process_s": _stats(whole_s), "run_s": _stats(run_s),
         "overhead_s": _stats(overhead_s), "interpreter_s": _stats(interp_s),
-        "ratio_whole_vs_run": _stats(ratio), "overhead_target_s": OVERHEAD_TARGET_S,
+        "ratio_whole_vs_run": _stats(ratio), "whole_process_no_cache_s": _stats(cold_s),
+        "run_no_cache_s": _stats(cold_run_s), "ratio_cache_vs_no_cache": _stats(vs_cold),
+        "overhead_target_s": OVERHEAD_TARGET_S,
         "met": met, "peak_rss_mib": round(peak_mib, 1), "top_imports": imports,
         "load_avg_before": load_before,
     }))

@@ -23,6 +23,9 @@ def test_one_round_reports_whole_process_next_to_the_run():
     assert res["overhead_s"]["median"] == pytest.approx(whole - run)
     assert res["ratio_whole_vs_run"]["median"] == pytest.approx(whole / run)
     assert res["met"] == (res["overhead_s"]["median"] <= res["overhead_target_s"])
+    cold = res["whole_process_no_cache_s"]["median"]
+    assert 0.0 < res["run_no_cache_s"]["median"] < cold
+    assert res["ratio_cache_vs_no_cache"]["median"] == pytest.approx(whole / cold)
     assert res["top_imports"] and all(r["cumulative_ms"] > 0 for r in res["top_imports"])
     assert "start-up overhead, s" in out.stdout
 

@@ -67,7 +67,7 @@ from dataclasses import dataclass, field
 from typing import Any, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
-import scipy.linalg
+# scipy.linalg is imported where a design needs it: a cached set-up loads without it
 
 from ibev_msgs_py.linear_model import LinearModel, rigid_directions, zoh
 
@@ -255,6 +255,7 @@ def augment(A: np.ndarray, B: np.ndarray, C: np.ndarray) -> Tuple[np.ndarray, np
 def uncontrollable_modes(A: np.ndarray, B: np.ndarray, stab_tol: float = STAB_TOL,
                          rtol: float = PBH_RTOL) -> List[complex]:
     """Eigenvalues of A with ``Re >= -stab_tol`` that B cannot reach (PBH eigenvector test)."""
+    import scipy.linalg
     B2 = B.reshape(A.shape[0], -1)
     w, vl = scipy.linalg.eig(A, left=True, right=False)
     out = []
@@ -396,6 +397,7 @@ class LqiDesign:
 
 
 def _solve_lqr(A_z: np.ndarray, B_z: np.ndarray, Q: np.ndarray, r: float) -> np.ndarray:
+    import scipy.linalg
     P = scipy.linalg.solve_continuous_are(A_z, B_z, Q, np.array([[r]]))
     return (B_z.T @ P / r).reshape(-1)
 
@@ -406,6 +408,7 @@ def design_basis(names: Sequence[str], N: np.ndarray) -> Tuple[np.ndarray, List[
     States outside the support of ``N`` keep their unit vector and label; inside the
     support the complement of ``N`` is labelled ``twist[i](labels...)``.
     """
+    import scipy.linalg
     n = len(names)
     if N.shape[1] == 0:
         return np.eye(n), list(names)
@@ -693,6 +696,7 @@ def _sampled_law(dm: LinearModel, red: _Reduction, K_z: np.ndarray, q: np.ndarra
     """Step (4) at ``dt_s``: the law's gains ``K_zd`` (discrete LQR, or the continuous
     ``K_z`` sampled), its closed-loop poles and those of the sampled ``K_z``; warnings go
     to ``notes``."""
+    import scipy.linalg
     kept, m = red.kept, len(red.kept)
     # ZOH model of the augmented system at dt_s, integrator by forward Euler:
     # x+ = Ad x + Bd u, xi+ = xi + dt (r - C x)

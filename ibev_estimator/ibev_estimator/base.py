@@ -25,7 +25,7 @@ from abc import ABC, abstractmethod
 from typing import Optional, Sequence, Tuple
 
 import numpy as np
-import scipy.linalg
+# scipy.linalg is imported where a design needs it: a cached set-up loads without it
 
 from ibev_msgs_py.linear_model import LinearModel, rigid_directions, zoh
 
@@ -34,6 +34,7 @@ from ibev_estimator import kernels
 
 def van_loan_q(A: np.ndarray, G: np.ndarray, q_psd: float, dt_s: float) -> np.ndarray:
     """``Q_d = int_0^dt e^{As} G q G^T e^{A^T s} ds`` for a scalar-PSD input ``G`` (n,)."""
+    import scipy.linalg
     n = A.shape[0]
     M = np.zeros((2 * n, 2 * n))
     M[:n, :n] = -A
@@ -48,6 +49,7 @@ def van_loan_q(A: np.ndarray, G: np.ndarray, q_psd: float, dt_s: float) -> np.nd
 def unobservable_modes(A: np.ndarray, C: np.ndarray, stab_tol: float = 1e-9,
                        rtol: float = 1e-9) -> list:
     """Eigenvalues of A with ``Re >= -stab_tol`` that C does not see (PBH test)."""
+    import scipy.linalg
     w, vr = scipy.linalg.eig(A)
     out = []
     cn = np.linalg.norm(C)
@@ -71,6 +73,7 @@ def estimation_basis(m: LinearModel) -> Tuple[np.ndarray, list]:
     The gain is ``L = T L_r``; the producer's ``excluded`` labels are *not* dropped unless
     needed (SOC is usually detectable through the EMF).
     """
+    import scipy.linalg
     n = m.n_states
     N = rigid_directions(m.A, m.C)
     dropped = []

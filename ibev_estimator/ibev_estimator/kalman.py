@@ -20,7 +20,7 @@ from __future__ import annotations
 from typing import Optional, Sequence, Tuple
 
 import numpy as np
-import scipy.linalg
+# scipy.linalg is imported where a design needs it: a cached set-up loads without it
 
 from ibev_msgs_py.linear_model import LinearModel
 
@@ -44,6 +44,7 @@ def continuous_kalman(A: np.ndarray, B_w: np.ndarray, C: np.ndarray, r_ww: float
     -------
     L : (n,) gain, P : (n, n) error covariance, poles : (n,) eig(A - L C)
     """
+    import scipy.linalg
     _check_noise(r_ww, r_vv)
     n = A.shape[0]
     G = B_w.reshape(n, 1)
@@ -99,6 +100,7 @@ class StationaryKalman(OutputInjectionEstimator):
     def __init__(self, model: LinearModel, dt_s: float, r_ww: float = 0.2,
                  r_vv: float = 0.2, x0: Optional[Sequence[float]] = None,
                  applied_input: bool = True):
+        import scipy.linalg
         super().__init__(model, dt_s, x0)
         #: the engines feed :meth:`predict` the applied duty of the drive's sample of step k,
         #: before :meth:`update` with ``y_k``; False: the command of step k-1 after the update
@@ -166,6 +168,7 @@ class MeasuredCurrentKalman(OutputInjectionEstimator):
     def __init__(self, model: LinearModel, dt_s: float, r_ww: float = 0.2,
                  r_vv: float = 0.2, x0: Optional[Sequence[float]] = None,
                  r_ii: float = R_II_DEFAULT, i_state: str = "i_m_a"):
+        import scipy.linalg
         super().__init__(model, dt_s, x0)
         if not (r_ii > 0 and np.isfinite(r_ii)):
             raise ValueError(f"r_ii: {r_ii} A^2, accepted a finite variance > 0")

@@ -15,7 +15,7 @@ from __future__ import annotations
 from typing import Optional, Sequence
 
 import numpy as np
-import scipy.linalg
+# scipy.linalg is imported where a design needs it: a cached set-up loads without it
 
 from ibev_msgs_py.linear_model import LinearModel
 
@@ -27,6 +27,7 @@ from ibev_estimator.kalman import discrete_noise
 def unobservable_subspace(A: np.ndarray, c_row: np.ndarray, rtol: float = 1e-8):
     """Orthonormal basis (n, k) of the span of eigenvectors of A that ``c_row`` misses,
     and their eigenvalues (PBH test over *all* modes; e.g. two identical RC branches)."""
+    import scipy.linalg
     w, vr = scipy.linalg.eig(A)
     cn = max(np.linalg.norm(c_row), 1e-300)
     lams, vecs = [], []
@@ -49,6 +50,7 @@ def place_observer(A: np.ndarray, c_row: np.ndarray, poles: np.ndarray):
     placed on ``(Vo^T A Vo, c_row Vo)`` and ``l = Vo l_o``. ``poles`` must have
     ``n - dim(Vu)`` entries. Returns ``(l, unobservable eigenvalues)``.
     """
+    import scipy.linalg
     n = A.shape[0]
     Vu, lams = unobservable_subspace(A, c_row)
     Vo = scipy.linalg.null_space(Vu.T) if Vu.shape[1] else np.eye(n)
@@ -174,6 +176,7 @@ class FullOrderLuenberger(OutputInjectionEstimator):
     def __init__(self, model: LinearModel, dt_s: float, r_ww: float = 0.2,
                  r_vv: float = 0.2, x0: Optional[Sequence[float]] = None,
                  poles: Optional[Sequence[complex]] = None, speedup: float = 2.0):
+        import scipy.linalg
         super().__init__(model, dt_s, x0)
         if not (speedup > 0 and np.isfinite(speedup)):
             raise ValueError(f"speedup: {speedup}, accepted > 0")
@@ -227,6 +230,7 @@ class ReducedOrderLuenberger(Estimator):
     def __init__(self, model: LinearModel, dt_s: float, r_ww: float = 0.2,
                  r_vv: float = 0.2, x0: Optional[Sequence[float]] = None,
                  poles: Optional[Sequence[complex]] = None, speedup: float = 2.0):
+        import scipy.linalg
         super().__init__(model, dt_s, x0)
         if not (speedup > 0 and np.isfinite(speedup)):
             raise ValueError(f"speedup: {speedup}, accepted > 0")

@@ -30,6 +30,10 @@ from ibev_msgs_py.catalogue import BATTERY_KINDS
 
 from . import kernels as K
 
+#: libyaml's safe loader where PyYAML has it (about 10x faster; same resolver, so the same
+#: values), the pure-Python one otherwise.
+_YAML_LOADER = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
+
 DATA_DIR = Path(__file__).resolve().parent / "data"
 TAGS = ("printed", "derived", "assumed", "fitted")
 #: Tags whose entries must name a ``source`` (``assumed`` names a ``reason`` instead).
@@ -414,7 +418,7 @@ def load_params(path: Union[str, Path]) -> PlantParams:
     """Load and validate a parameter file (YAML with tagged values)."""
     path = Path(path)
     try:
-        doc = yaml.safe_load(path.read_text())
+        doc = yaml.load(path.read_text(), Loader=_YAML_LOADER)
     except FileNotFoundError:
         raise FileNotFoundError(f"parameter file {str(path)!r} does not exist") from None
     return params_from_dict(doc)

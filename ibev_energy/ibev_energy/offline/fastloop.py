@@ -369,29 +369,31 @@ def run_setup(setup: Setup, trace_path=None,
 
 
 def run_fast(scenario: Scenario, trace_path=None,
-             progress: Optional[Callable[[int, int], None]] = None) -> RunResult:
+             progress: Optional[Callable[[int, int], None]] = None,
+             setup_cache: bool = False) -> RunResult:
     """Build the scenario like the reference engine and run it with the fused loop.
 
     Falls back to the reference engine (report field ``engine`` says which ran) when
     numba is missing or :func:`supports` says the fast loop cannot replay the setup exactly.
+    ``setup_cache``: take the set-up from :mod:`ibev_energy.offline.setup_cache`.
     """
     from ibev_energy.offline.reference_engine import reference_loop
-    from ibev_energy.offline.scenario import import_cores
+    from ibev_energy.offline.setup_cache import timed_setup
 
-    import_cores()
-    load_compiled()
-    t0 = time.perf_counter()
-    setup = build(scenario)
+    setup, wall, _ = timed_setup(scenario, setup_cache)
     # without numba the fused loop is plain Python, slower than the reference loop
     if not K.HAVE_NUMBA or supports(setup) is not None:
+        t0 = time.perf_counter()
         stats = reference_loop(setup, trace_path, progress)
         energy = dict(setup.plant.energy)
         stats.distance_m = energy["distance_m"]
         engine = "reference"
     else:
+        load_compiled(setup)  # off the clock: numba's cache load or compile, once a process
+        t0 = time.perf_counter()
         energy, stats, _ = run_setup(setup, trace_path, progress)
         engine = "fast"
-    wall = time.perf_counter() - t0
+    wall += time.perf_counter() - t0
     return RunResult(report=make_report(setup, energy, stats, wall, engine), energy=energy,
                      setup=setup)
 
@@ -399,15 +401,18 @@ def run_fast(scenario: Scenario, trace_path=None,
 _LOADED = False
 
 
-def load_compiled() -> None:
+def load_compiled(setup: Optional[Setup] = None) -> None:
     """Compile or load (numba cache) the fused loop once per process, off the run's clock.
 
-    A zero-step call with the argument types of a real run triggers numba's dispatch.
+    A zero-step call with the argument types of a real run triggers numba's dispatch. Every
+    setup the loop supports gives the same types, so a run passes its own ``setup``; without
+    one (a worker warming up before its first run) a flat-cycle setup is built for it.
     """
     global _LOADED
     if _LOADED or not K.HAVE_NUMBA:
         return
-    setup = build(Scenario(model="IMK-1", cycle="flat", estimator="none"))
+    if setup is None:
+        setup = build(Scenario(model="IMK-1", cycle="flat", estimator="none"))
     a = _arrays(setup)
     n = a["xh"].size
     _chunk(0, 0, *[a[k] for k in _ORDER], np.zeros(1), np.zeros(1),

@@ -22,7 +22,7 @@ from ibev_msgs_py import catalogue
 
 def run_scenario(scenario: Scenario, trace_path=None,
                  progress: Optional[Callable[[int, int], None]] = None,
-                 engine: str = "reference") -> RunResult:
+                 engine: str = "reference", setup_cache: bool = False) -> RunResult:
     """Run one scenario and return its report.
 
     Parameters
@@ -35,17 +35,23 @@ def run_scenario(scenario: Scenario, trace_path=None,
     engine : {"reference", "fast"}
         ``reference``: the Python loop over the core objects (the definition);
         ``fast``: ``ibev_energy.offline.fastloop`` (same matrices and kernel, compiled).
+    setup_cache : bool
+        Take the built set-up from the disk cache (:mod:`ibev_energy.offline.setup_cache`)
+        and store it there: a repeated run skips linearization and design (``ibev-sim``).
+        The report is the same either way; ``wall_s`` then counts the cache's load.
     """
+    from ibev_energy.offline.setup_cache import timed_setup
+
     catalogue.accepted("engine", engine, ENGINES)
     if engine == "fast":
         from ibev_energy.offline.fastloop import run_fast
-        return run_fast(scenario, trace_path=trace_path, progress=progress)
-    import_cores()
+        return run_fast(scenario, trace_path=trace_path, progress=progress,
+                        setup_cache=setup_cache)
+    setup, wall, _ = timed_setup(scenario, setup_cache)
     t0 = time.perf_counter()
-    setup = build(scenario)
     stats = reference_loop(setup, trace_path, progress)
     energy = dict(setup.plant.energy)
     stats.distance_m = energy["distance_m"]
-    wall = time.perf_counter() - t0
+    wall += time.perf_counter() - t0
     return RunResult(report=make_report(setup, energy, stats, wall, "reference"),
                      energy=energy, setup=setup)

@@ -35,8 +35,11 @@ quadrature states over [0, t_n]; ``soc_start`` from m_0, ``soc_end`` at t_n.
 from __future__ import annotations
 
 import functools
+import hashlib
 import math
+import os
 from dataclasses import asdict, dataclass, field
+from pathlib import Path
 from typing import Any, Dict, Optional, Tuple
 
 import numpy as np
@@ -254,6 +257,48 @@ def vehicle_params(scenario: Scenario):
     return params_design, params_plant
 
 
+def _cycle_file_sha256(cycle: str, cache: Optional[dict]) -> Optional[str]:
+    """SHA-256 of a cycle given as a file (its bytes fix the run, not its path); read once
+    per ``cache``. None for a shipped cycle (the code identifies it)."""
+    from ibev_profiles.cycles import ALIASES, SHIPPED
+    name = cycle.strip().lower()
+    if ALIASES.get(name, name) in SHIPPED or not os.path.isfile(cycle):
+        return None
+    if cache is not None and ("cycle", cycle) in cache:
+        return cache[("cycle", cycle)]
+    digest = hashlib.sha256(Path(cycle).read_bytes()).hexdigest()
+    if cache is not None:
+        cache[("cycle", cycle)] = digest
+    return digest
+
+
+def plain_params(params, cache: Optional[dict] = None) -> Any:
+    """``params`` as plain JSON values (memoised by identity in ``cache``: nominal runs
+    share their sets)."""
+    from ibev_msgs_py.jsonio import json_safe
+    if cache is None:
+        return json_safe(asdict(params))
+    hit = cache.get(id(params))
+    if hit is None or hit[0] is not params:
+        hit = cache[id(params)] = (params, json_safe(asdict(params)))
+    return hit[1]
+
+
+def scenario_identity(scenario: Scenario, cache: Optional[dict] = None) -> Dict[str, Any]:
+    """What fixes a run besides the code: the resolved scenario, both resolved parameter
+    sets and a cycle file's SHA-256, as plain JSON values.
+
+    The vehicle file's path is left out (its content is in the parameter sets), so the same
+    vehicle under another path is the same run. ``cache``: see :func:`plain_params`.
+    """
+    params_design, params_plant = vehicle_params(scenario)
+    fields = scenario_fields(scenario)
+    fields.pop("vehicle", None)
+    return {"scenario": fields, "vehicle_design": plain_params(params_design, cache),
+            "vehicle_plant": plain_params(params_plant, cache),
+            "cycle_sha256": _cycle_file_sha256(scenario.cycle, cache)}
+
+
 @dataclass
 class Setup:
     """Every object of one run, built once from a :class:`Scenario` (both engines use it)."""
@@ -278,7 +323,9 @@ class Setup:
 
 
 def import_cores() -> None:
-    """Import every core module a run needs, so ``wall_s`` does not include import time."""
+    """Import every core module a run needs, so ``wall_s`` does not include import time
+    (scipy.linalg too: the cores import it where they design, not at their top)."""
+    import scipy.linalg  # noqa: F401
     import ibev_controller.lqi  # noqa: F401
     import ibev_controller.pi  # noqa: F401
     import ibev_estimator  # noqa: F401

@@ -192,7 +192,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         if sc.vehicle is not None:
             vehicle_params(sc)  # a bad vehicle file is named before anything is built
         progress = None if args.quiet else Progress(label=sc.label())
-        res = run_scenario(sc, trace_path=args.trace, progress=progress, engine=args.engine)
+        res = run_scenario(sc, trace_path=args.trace, progress=progress, engine=args.engine,
+                           setup_cache=True)
     except (ValueError, KeyError, FileNotFoundError) as exc:
         sys.stderr.write(f"ibev-sim: error: {exc}\n")
         return 2

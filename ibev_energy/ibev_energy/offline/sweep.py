@@ -66,6 +66,7 @@ from typing import Any, Dict, Iterator, List, Optional, Sequence, TextIO, Tuple
 from ibev_energy.metrics.drive_quality import SWEEP_COLUMNS, sweep_columns
 from ibev_energy.offline.runner import (ENGINES, REPORT_KEYS, Scenario, run_scenario, scenario_dict,
                                         scenario_fields, vehicle_params)
+from ibev_energy.offline.scenario import plain_params, scenario_identity
 from ibev_msgs_py import catalogue, jsonio, provenance
 from ibev_msgs_py.jsonio import json_safe  # noqa: F401 (re-exported)
 
@@ -140,48 +141,15 @@ def code_identity() -> Dict[str, Any]:
             "packages": provenance.package_versions()}
 
 
-def _cycle_file_sha256(cycle: str, cache: Optional[dict]) -> Optional[str]:
-    """SHA-256 of a cycle given as a file (its bytes fix the run, not its path); read once
-    per ``cache`` (one sweep)."""
-    from ibev_profiles.cycles import ALIASES, SHIPPED
-    name = cycle.strip().lower()
-    if ALIASES.get(name, name) in SHIPPED or not os.path.isfile(cycle):
-        return None
-    if cache is not None and ("cycle", cycle) in cache:
-        return cache[("cycle", cycle)]
-    digest = hashlib.sha256(Path(cycle).read_bytes()).hexdigest()
-    if cache is not None:
-        cache[("cycle", cycle)] = digest
-    return digest
-
-
 def run_key(scenario: Scenario, engine: str, code: Dict[str, Any],
             cache: Optional[dict] = None) -> str:
-    """Content hash of one run: the resolved scenario, both resolved vehicles, a cycle
-    file's bytes, the engine and ``code`` (:func:`code_identity`).
-
-    The vehicle file's path is left out (its content is in the parameter sets), so the same
-    vehicle under another path is the same run. ``cache`` (a dict kept for one sweep) saves
-    converting shared parameter sets and reading a cycle file again.
+    """Content hash of one run: :func:`~ibev_energy.offline.scenario.scenario_identity`
+    (the resolved scenario, both resolved vehicles, a cycle file's bytes), the engine and
+    ``code`` (:func:`code_identity`). ``cache`` (a dict kept for one sweep) saves converting
+    shared parameter sets and reading a cycle file again.
     """
-    params_design, params_plant = vehicle_params(scenario)
-    fields = scenario_fields(scenario)
-    fields.pop("vehicle", None)
-    doc = {"scenario": fields, "vehicle_design": _plain(params_design, cache),
-           "vehicle_plant": _plain(params_plant, cache),
-           "cycle_sha256": _cycle_file_sha256(scenario.cycle, cache), "engine": engine,
-           "code": code}
+    doc = dict(scenario_identity(scenario, cache), engine=engine, code=code)
     return hashlib.sha256(provenance.canonical_json(doc).encode()).hexdigest()
-
-
-def _plain(params, cache: Optional[dict]) -> Any:
-    """``params`` as plain JSON values (memoised by identity: nominal runs share sets)."""
-    if cache is None:
-        return json_safe(dataclasses.asdict(params))
-    hit = cache.get(id(params))
-    if hit is None or hit[0] is not params:
-        hit = cache[id(params)] = (params, json_safe(dataclasses.asdict(params)))
-    return hit[1]
 
 
 # ------------------------------------------------------------------------------------------
@@ -1102,6 +1070,6 @@ def _row(index: int, sc: Scenario, key: str, report: Dict[str, Any],
     row["grid_index"] = index
     params_design, params_plant = vehicle_params(sc)
     row["scenario"] = scenario_record(sc)
-    row["vehicle_design"] = _plain(params_design, cache)
-    row["vehicle_plant"] = _plain(params_plant, cache)
+    row["vehicle_design"] = plain_params(params_design, cache)
+    row["vehicle_plant"] = plain_params(params_plant, cache)
     return row
