@@ -347,10 +347,15 @@ def test_controller_does_not_time_out_on_references_older_than_a_state_it_holds(
     assert ctl.state_timeouts == 0 and not ctl.state_timed_out and ctl.steps == 0
     ctl._on_reference(20 * dt_ns, {"speed_mps": 5.0})
     assert ctl.steps == 1 and ctl.last_stamp == 20 * dt_ns
+    assert ctl.input_summary().get("waiting") is None  # nothing held beyond step 20
     ctl._on_reference(21 * dt_ns, {"speed_mps": 5.0})  # waits for a state that does not come
     spin_until(ex, lambda: ctl.state_timeouts == 1, "the warning for a reference that waits")
     ex.shutdown()
     assert ctl.state_timed_out and ctl.steps == 1
+    # a cut-short run's input record says where the controller stood
+    assert ctl.input_summary()["waiting"] == {
+        "armed": True, "stamp_ns": 21 * dt_ns, "has": [contract.SPEED_REFERENCE],
+        "waits_for": [contract.ESTIMATE]}
 
 
 # --------------------------------------------------------------------- run_cycle.sh

@@ -58,7 +58,7 @@ from std_msgs.msg import Header
 
 from ibev_msgs_py import catalogue, contract, convert
 from ibev_msgs_py.linear_model import LinearModel
-from ibev_msgs_py.validate import Rejected, applied_duty_of, select_labels
+from ibev_msgs_py.validate import Rejected, applied_duty_of, oldest_unanswered, select_labels
 from ibev_msgs_py.ros import (IbevNode, TIME_MODES, matched_pubs, matched_subs, node_main,
                               param, read_linear_model, validate_fields)
 from ibev_controller.lqi import STANDSTILL_MPS
@@ -370,6 +370,13 @@ class ControllerNode(IbevNode):
         if out is not None and self.stand_ins:
             out["stand_in"] = {contract.MOTOR: self.stand_ins}
         return out
+
+    def waiting(self):
+        held = {self.params.state_topic: self.states, contract.SPEED_REFERENCE: self.refs}
+        if self.sub_motor is not None:
+            held[contract.MOTOR] = self.motor
+        return oldest_unanswered(held, (self.params.state_topic, contract.SPEED_REFERENCE),
+                                 self.last_stamp, self.end_stamp, self.armed)
 
     def _on_motor(self, stamp: int, vals: Dict[str, float]) -> None:
         """``plant/motor`` (lqi_ff): the duty the drive applied over [t_{k-1}, t_k]."""

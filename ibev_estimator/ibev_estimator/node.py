@@ -68,7 +68,8 @@ from std_msgs.msg import Header
 
 from ibev_msgs_py import catalogue, contract, convert
 from ibev_msgs_py.linear_model import LinearModel
-from ibev_msgs_py.validate import Rejected, applied_duty_of, motor_output, select_labels
+from ibev_msgs_py.validate import (Rejected, applied_duty_of, motor_output, oldest_unanswered,
+                                   select_labels)
 from ibev_msgs_py.ros import (IbevNode, TIME_MODES, matched_pubs, matched_subs, node_main,
                               param, read_linear_model, validate_fields)
 
@@ -240,6 +241,13 @@ class EstimatorNode(IbevNode):
         if out is not None and self.stand_ins:
             out["stand_in"] = {contract.MOTOR: self.stand_ins}
         return out
+
+    def waiting(self):
+        held = {contract.JOINT_STATES: self.meas}
+        held[contract.MOTOR if self.applied else contract.COMMAND] = \
+            self.motor if self.applied else self.cmds
+        return oldest_unanswered(held, (contract.JOINT_STATES,), self.last_stamp,
+                                 self.end_stamp, self.core is not None)
 
     def _sim(self) -> bool:
         return self.params.time_mode == "sim"

@@ -850,3 +850,42 @@ class InputGuard:
         if self.dropped:
             out["dropped"] = dict(sorted(self.dropped.items()))
         return out
+
+
+def oldest_unanswered(held: Mapping[str, Mapping[int, Any]], primary: Sequence[str],
+                      answered_stamp: Optional[int], end_stamp: Optional[int],
+                      armed: bool = True) -> Optional[Dict[str, Any]]:
+    """The oldest step a node holds an input of but has not answered, for its input record.
+
+    Parameters
+    ----------
+    held : mapping topic -> {stamp_ns: value}
+        What the node buffers per input topic.
+    primary : sequence of str
+        The topics whose presence makes a step one the node must answer (a motor sample
+        alone, after the last step, is not).
+    answered_stamp : int or None
+        The stamp of the last step answered (None or < 0: none yet).
+    end_stamp : int or None
+        The run's last step, once known: a node that answered it is not waiting.
+    armed : bool
+        False while the node still waits for its readers and writers.
+
+    Returns
+    -------
+    dict or None
+        ``{"armed", "stamp_ns", "has", "waits_for"}``, or None when nothing is pending and
+        the node is armed, or when it answered the run's last step.
+    """
+    last = -1 if answered_stamp is None else answered_stamp
+    if end_stamp is not None and last >= end_stamp:
+        return None
+    pending = [s for t in primary for s in held[t]
+               if s > last and (end_stamp is None or s <= end_stamp)]
+    if not pending:
+        return None if armed else {"armed": False, "stamp_ns": None, "has": [],
+                                   "waits_for": sorted(held)}
+    s = min(pending)
+    return {"armed": bool(armed), "stamp_ns": int(s),
+            "has": [t for t, d in held.items() if s in d],
+            "waits_for": [t for t, d in held.items() if s not in d]}

@@ -364,3 +364,27 @@ def test_dropped_buffer_counts_reach_the_report():
     assert rep["input_dropped"] == {"/controller": {"reference/speed": 559}}
     assert rep["input_dropped_total"] == 559
     assert inputs_report.report_fields({}, 0)["input_dropped"] == {}
+
+
+def test_oldest_unanswered_names_the_step_and_what_it_waits_for():
+    from ibev_msgs_py.validate import oldest_unanswered
+    held = {"state": {30: 1.0, 20: 1.0}, "ref": {20: 5.0, 10: 5.0}, "motor": {40: 0.1}}
+    primary = ("state", "ref")
+    # step 10 is answered: the oldest held beyond it is 20, which has state and reference
+    assert oldest_unanswered(held, primary, 10, None) == {
+        "armed": True, "stamp_ns": 20, "has": ["state", "ref"], "waits_for": ["motor"]}
+    # 30 has a state only
+    assert oldest_unanswered(held, primary, 20, None)["waits_for"] == ["ref", "motor"]
+    # a motor sample alone is no step to answer; nothing else is held beyond 30
+    assert oldest_unanswered(held, primary, 30, None) is None
+    # the run's last step answered: not waiting, whatever is held
+    assert oldest_unanswered(held, primary, 20, 20) is None
+    # what lies beyond the run's end does not count
+    assert oldest_unanswered({"state": {30: 1.0}, "ref": {}}, primary, 10, 20) is None
+    # nothing answered yet (None or -1)
+    for none_yet in (None, -1):
+        assert oldest_unanswered(held, primary, none_yet, None)["stamp_ns"] == 10
+    # not armed: said even with nothing held
+    assert oldest_unanswered({"state": {}, "ref": {}}, primary, None, None, armed=False) == {
+        "armed": False, "stamp_ns": None, "has": [], "waits_for": ["ref", "state"]}
+

@@ -832,16 +832,20 @@ async def _serve_until_stopped(address: str, conn, name: str) -> None:
             _, pending = await asyncio.wait(ends, return_when=asyncio.FIRST_COMPLETED)
             for fut in pending:
                 fut.cancel()
+            if told.is_set():
+                # told to leave: a heartbeat still in flight while the worker closes its
+                # connections fails, and distributed logs that as an error with a traceback
+                _quiet_distributed_logs(logging.CRITICAL + 1)
     finally:
         loop.remove_reader(conn.fileno())
 
 
-def _quiet_distributed_logs() -> None:
-    """Errors only from ``distributed``'s log handlers (as ``LocalCluster(silence_logs=
-    logging.ERROR)`` does for its workers)."""
+def _quiet_distributed_logs(level: int = logging.ERROR) -> None:
+    """Only records of ``level`` and above from ``distributed``'s log handlers (ERROR: as
+    ``LocalCluster(silence_logs=logging.ERROR)`` does for its workers)."""
     for handler in logging.getLogger("distributed").handlers:
         if isinstance(handler, logging.StreamHandler):
-            handler.setLevel(logging.ERROR)
+            handler.setLevel(level)
 
 
 @contextlib.contextmanager

@@ -130,7 +130,16 @@ class IbevNode(Node):
         gate = self.start_gate
         if gate is not None and gate.dropped:
             out.setdefault("dropped", {})[f"held before {contract.PLANT_START}"] = gate.dropped
+        waiting = self.waiting()
+        if waiting is not None:
+            out["waiting"] = waiting
         return out
+
+    def waiting(self) -> Optional[Dict[str, Any]]:
+        """Where a node that has not reached the run's end stands: the oldest step it holds
+        an input of but has not answered, which inputs it has and which it waits for
+        (:func:`ibev_msgs_py.validate.oldest_unanswered`). None here; the loop nodes override it."""
+        return None
 
     @contextlib.contextmanager
     def config_file(self, name: str, accepted: str):
