@@ -38,9 +38,16 @@ def assert_realtime_run_accounted(rep, latency, stderr):
     own latency record says so). On a machine too busy for that, a command later than the
     monitor's window is rejected as stale: the loss is not hidden, the report and the
     summary line count it alike. Lossless cannot be demanded of a wall-clock loop whose
-    machine stalls it for a second."""
-    assert rep["complete"] is True and rep["last_step"] == 1499, rep["last_step"]
+    machine stalls it for a second. Nor can the end step be: a stall longer than the loop
+    queues (depth 100) loses samples at the profile, and a profile that never got the
+    sample of the cycle's last step ends at the first later one (the profile node's rule)."""
+    assert rep["complete"] is True and rep["last_step"] == rep["end_step"], \
+        (rep["last_step"], rep["end_step"])
     assert rep["duplicate_steps"] == 0
+    if latency["max_ms"] < ON_TIME_MS:
+        assert rep["last_step"] == 1499, rep["last_step"]
+    else:
+        assert rep["last_step"] >= 1499, rep["last_step"]
     # the plant takes a command only within its period, and learns the end from a latched
     # message: on a stalled machine the last command can come after the plant's last tick,
     # and the end a few ticks late. Its own record says whether every period was kept.
