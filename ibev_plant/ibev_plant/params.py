@@ -418,9 +418,13 @@ def load_params(path: Union[str, Path]) -> PlantParams:
     """Load and validate a parameter file (YAML with tagged values)."""
     path = Path(path)
     try:
-        doc = yaml.load(path.read_text(), Loader=_YAML_LOADER)
+        text = path.read_text()
     except FileNotFoundError:
         raise FileNotFoundError(f"parameter file {str(path)!r} does not exist") from None
+    try:
+        doc = yaml.load(text, Loader=_YAML_LOADER)
+    except yaml.YAMLError:
+        doc = yaml.safe_load(text)  # raises again: the pure-Python parser says what it expected
     return params_from_dict(doc)
 
 
