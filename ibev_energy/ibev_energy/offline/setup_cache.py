@@ -1,5 +1,5 @@
-"""A disk cache of built run set-ups: a repeated ``ibev-sim`` run skips linearization, design
-and the import of scipy.
+"""A disk cache of built run set-ups: a repeated ``ibev-sim`` run skips linearization and
+design (with an observer, the import of scipy.signal too).
 
 :func:`ibev_energy.offline.scenario.build` is a pure function of the resolved scenario, the
 two resolved parameter sets, a cycle file's bytes and the code. :func:`key` hashes all of
@@ -11,7 +11,8 @@ step ran; a hit unpickles a fresh copy, so no two runs share an object.
 
 Where: ``$IBEV_CACHE_DIR``, else ``$XDG_CACHE_HOME/ibev``, else ``~/.cache/ibev``; the set-ups
 go to its ``setups/`` folder (created with mode 0700; a folder another user owns, or that
-others may write, is not read: a pickle runs code when it is loaded). At most :data:`MAX_ENTRIES` files are kept, the least recently used go first.
+others may write, is not read: a pickle runs code when it is loaded). At most
+:data:`MAX_ENTRIES` files are kept, the least recently used go first.
 ``IBEV_SETUP_CACHE=0`` turns the cache off. A cache that cannot be written, or a file that
 cannot be read back (cut short, from another version), costs a build and nothing else.
 """
