@@ -201,6 +201,11 @@ class Child:
             self.proc.wait(timeout=grace_s)
         except subprocess.TimeoutExpired:
             pass
+        # SIGKILL is sent at once, but a killed process takes a while to exit on a busy
+        # machine: return once the group has no live member (bounded), not before
+        t_end = time.monotonic() + grace_s
+        while self.own_group and self.group_members() and time.monotonic() < t_end:
+            time.sleep(0.02)
         if self.t_end is None:
             self.t_end = time.monotonic()
         return self.proc.poll()
