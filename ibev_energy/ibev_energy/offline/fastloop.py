@@ -404,9 +404,10 @@ _LOADED = False
 def load_compiled(setup: Optional[Setup] = None) -> None:
     """Compile or load (numba cache) the fused loop once per process, off the run's clock.
 
-    A zero-step call with the argument types of a real run triggers numba's dispatch. Every
-    setup the loop supports gives the same types, so a run passes its own ``setup``; without
-    one (a worker warming up before its first run) a flat-cycle setup is built for it.
+    A zero-step call with the argument types of a real run triggers numba's dispatch. A run
+    passes its own ``setup``, so the specialisation it needs is the one loaded (setups of
+    other estimators can differ in array layout); without one (a worker warming up before
+    its first run) a flat-cycle setup is built for it.
     """
     global _LOADED
     if _LOADED or not K.HAVE_NUMBA:
