@@ -46,6 +46,7 @@ state held (late ones, whose states never came) wait for nothing and are not cou
 
 from __future__ import annotations
 
+import copy
 import math
 import time
 from dataclasses import dataclass
@@ -195,6 +196,14 @@ def make_core(p: ControllerNodeParams, lin: LinearModel):
     return PiController.from_gains(gains, dt_s, C=design.C, **kw)
 
 
+def warm_up(core: Any, n_states: int, applied: bool) -> None:
+    """Three steps of a copy of ``core`` (at rest, then moving): its kernels are loaded."""
+    c = copy.deepcopy(core)
+    x = np.zeros(n_states)
+    for r, u_a in ((0.0, math.nan), (100.0, 0.1), (100.0, 0.1)):
+        c.step(x, r, u_a) if applied else c.step(x, r)
+
+
 class ControllerNode(IbevNode):
     """Stamped command per (state, reference) pair (see module docstring).
 
@@ -213,7 +222,8 @@ class ControllerNode(IbevNode):
                  params: Optional[ControllerNodeParams] = None, **node_kwargs):
         super().__init__("controller", ControllerNodeParams, params=params, **node_kwargs)
         p: ControllerNodeParams = self.params
-        if core is None:
+        built = core is None
+        if built:
             lin = read_linear_model(self)  # a malformed file: a parameter error (exit 2)
             core = make_core(p, lin)
             state_names = lin.state_names
@@ -231,6 +241,8 @@ class ControllerNode(IbevNode):
                              "disagrees with ibev_msgs_py.catalogue.APPLIED_INPUT_CONTROLLERS")
         self.s2o = float(speed_to_output)
         self.labels = tuple(state_names)
+        if built:
+            self.warm_up("control law", lambda: warm_up(core, len(self.labels), self.applied))
         self.states: Dict[int, np.ndarray] = {}
         self.refs: Dict[int, float] = {}
         # lqi_ff: applied duty of the drive's samples by stamp; the newest consumed one

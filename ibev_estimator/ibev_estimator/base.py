@@ -21,6 +21,7 @@ reads ``R_vv`` as a PSD; ``StationaryKalman.L_continuous`` gives that gain.)
 
 from __future__ import annotations
 
+import copy
 from abc import ABC, abstractmethod
 from typing import Optional, Sequence, Tuple
 
@@ -173,6 +174,22 @@ class Estimator(ABC):
 
     def reset(self, x0: Optional[Sequence[float]] = None) -> None:
         self.x = self.x0 if x0 is None else x0
+
+    def started_at(self, x0: Sequence[float]) -> "Estimator":
+        """A copy of this estimator that starts from ``x0``: the estimator that building it
+        with ``x0`` gives, without repeating the design.
+
+        A realtime node learns ``x0`` from the plant's first sample; the design (a Riccati
+        solve, 10-200 ms) is done before the run instead. Call it on an estimator that has
+        not been stepped: the copy keeps what stepping changes (a time-varying covariance).
+        """
+        x0 = np.asarray(x0, dtype=float).reshape(-1)
+        if x0.shape != self.x0.shape:
+            raise ValueError(f"x0: shape {x0.shape}, expected {self.x0.shape}")
+        est = copy.deepcopy(self)
+        est.x0 = x0.copy()
+        est.reset()
+        return est
 
     @abstractmethod
     def predict(self, u: float, dt_s: Optional[float] = None) -> None:

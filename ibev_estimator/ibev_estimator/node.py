@@ -161,6 +161,15 @@ def make_core(p: EstimatorNodeParams, lin: LinearModel, x0=None):
     return core
 
 
+def warm_up(core) -> None:
+    """Two periods of a copy of ``core``: its kernels are loaded."""
+    est = core.started_at(core.x0)
+    y = (0.0, 0.0) if getattr(est, "measures_current", False) else 0.0
+    for _ in range(2):
+        est.predict(0.0, est.dt_s)
+        est.update(y)
+
+
 class EstimatorNode(IbevNode):
     """Stamped estimate per sample (see module docstring).
 
@@ -179,7 +188,10 @@ class EstimatorNode(IbevNode):
         p: EstimatorNodeParams = self.params
         if core_factory is None:
             lin = read_linear_model(self)  # a malformed file: a parameter error (exit 2)
-            core_factory = lambda x0: make_core(p, lin, x0)  # noqa: E731
+            # designed now, started at x0 when it is known (the first plant/state)
+            proto = make_core(p, lin)
+            self.warm_up("estimator", lambda: warm_up(proto))
+            core_factory = proto.started_at
             state_names = lin.state_names
             # x0_source x_op: the operating point the filter works about (zeros if the file
             # has none; entries it leaves null read as 0, as make_estimator reads them)

@@ -296,3 +296,40 @@ def test_importing_the_estimators_does_not_load_scipy_signal():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          timeout=300, check=True).stdout.split()
     assert out == ["False", "True"]
+
+
+def _drive(est, n_steps=60):
+    """Estimates of ``n_steps`` periods with a fixed, non-trivial input sequence."""
+    rng = np.random.default_rng(7)
+    out = []
+    for k in range(n_steps):
+        if k:
+            est.predict(0.3 + 0.1 * rng.normal(), est.dt_s)
+        y = 40.0 + rng.normal()
+        est.update((y, 2.0 + rng.normal()) if getattr(est, "measures_current", False) else y)
+        out.append(np.concatenate([est.x, est.variances]))
+    return np.array(out)
+
+
+@pytest.mark.parametrize("kind", ESTIMATOR_KINDS)
+@pytest.mark.parametrize("model", ["IMK-1", "IMK-4", "affine"])
+def test_started_at_is_the_estimator_built_with_that_x0(kind, model):
+    # a realtime node designs before the run and starts the copy at the plant's first state:
+    # the same estimates, bit for bit, as an estimator designed with that x0
+    if model == "affine":  # kalman_im measures the state named i_m_a
+        lin = dict(affine_model(), state_names=["omega", "i_m_a", "vc", "soc"])
+    else:
+        lin = pytest.importorskip("ibev_plant.linearize").linearize(model)
+    n = len(lin["state_names"] if isinstance(lin, dict) else lin.state_names)
+    x0 = np.linspace(0.5, 3.0, n) * (1.0 + np.arange(n))
+    proto = make_estimator(kind, lin, 0.01)
+    a = make_estimator(kind, lin, 0.01, x0=x0)
+    b = proto.started_at(x0)
+    np.testing.assert_array_equal(b.x, x0)
+    np.testing.assert_array_equal(_drive(b), _drive(a))
+    # the prototype is untouched and can start another run
+    np.testing.assert_array_equal(proto.x, np.zeros(n))
+    np.testing.assert_array_equal(_drive(proto.started_at(x0)), _drive(
+        make_estimator(kind, lin, 0.01, x0=x0)))
+    with pytest.raises(ValueError, match=r"x0: shape \(2,\), expected"):
+        proto.started_at([1.0, 2.0])

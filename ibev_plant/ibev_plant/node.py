@@ -23,6 +23,7 @@ docs/ros_runtime.md (time modes, lock-step protocol, watchdog) has the whole pro
 
 from __future__ import annotations
 
+import copy
 import math
 import time
 from dataclasses import dataclass
@@ -218,6 +219,17 @@ def sample_msgs(stamp_ns: int, m: Any, output_kind: str, capacity_ah: float,
                                                         out=o.get(contract.PLANT_STATE))
 
 
+def warm_up(core: Any, output_kind: str, state_labels: Sequence[str]) -> None:
+    """Two steps of a copy of ``core`` and their messages: its kernels are loaded."""
+    plant = copy.deepcopy(core)
+    for u in (0.0, 0.5):
+        plant.step(u, grade_frac=0.0)
+        for _ in sample_msgs(0, plant.measure(), output_kind, 1.0, state_labels,
+                             lambda: np.asarray(plant.state_as(list(state_labels)))):
+            pass
+        convert.energy_to_msg(0, plant.energy)
+
+
 class PlantNode(IbevNode):
     """The simulated vehicle (see module docstring).
 
@@ -246,6 +258,9 @@ class PlantNode(IbevNode):
         self.state_labels = parse_labels(p.state_labels) or state_names_of(self.core)
         battery = getattr(getattr(self.core, "params", None), "battery", None)
         self.capacity_ah = float(getattr(battery, "capacity_ah", math.nan))
+        if core is None:
+            self.warm_up("plant", lambda: warm_up(self.core, self.output_kind,
+                                                  self.state_labels))
         self.k = -1  # step whose samples are out
         self.t0_ns = 0
         self.end_stamp_ns: Optional[int] = None

@@ -257,6 +257,9 @@ class EnergyMonitor(IbevNode):
                             else gate.wrap(callback))
             self.subs.append(self.create_subscription(_msg_class(msgtype), name,
                                                       self.guard(callback), qos, raw=True))
+        # the first report imports the report's key order and its metrics (0.4-1.5 s): now,
+        # not in the first publish, which in a composed realtime run would stall the loop
+        self.warm_up("report", self.core.snapshot)
         steady = Clock(clock_type=ClockType.STEADY_TIME)
         self.create_timer(p.publish_period_s, self.guard(self._publish_indices), clock=steady)
         self.create_timer(p.flush_period_s, self.guard(self.recorder.flush), clock=steady)

@@ -141,6 +141,14 @@ class IbevNode(Node):
         (:func:`ibev_msgs_py.validate.oldest_unanswered`). None here; the loop nodes override it."""
         return None
 
+    def warm_up(self, what: str, steps: Callable[[], None]) -> None:
+        """Run ``steps`` (a few steps of a copy of this node's core) now, before the node is
+        ready: a process's first call of a compiled kernel loads it (0.2-0.3 s), which in
+        the first callback of a realtime run answers the first samples up to a second late."""
+        t0 = time.perf_counter()
+        steps()
+        self.get_logger().debug(f"{what}: warmed up in {(time.perf_counter() - t0) * 1e3:.0f} ms")
+
     @contextlib.contextmanager
     def config_file(self, name: str, accepted: str):
         """Context: read parameter ``name``'s file; a malformed file is a :class:`ConfigError`.
