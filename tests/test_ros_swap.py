@@ -156,10 +156,11 @@ def _swap_run(tmp_path, ctx, start):
     if start == "stream":
         driver = FirstOrderDriver(expected_sample_subscribers=0, wait=False, **kw)
         ex.add_node(driver)
-        t_end = time.monotonic() + 0.5  # 25 samples go out to nobody
-        while time.monotonic() < t_end:
+        # at least 10 samples go out to nobody: counted, not timed (a busy machine is slow)
+        t_end = time.monotonic() + 60.0
+        while driver.k < 10:
+            assert time.monotonic() < t_end, f"the driver sent {driver.k} samples in 60 s"
             ex.spin_once(timeout_sec=0.01)
-        assert driver.k >= 10
         nodes = [monitor()] + loop_nodes(0) + [driver]
     elif start == "late_monitor":
         # the driver waits for profile and estimator only; the monitor joins 0.5 s later
