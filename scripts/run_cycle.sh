@@ -2,6 +2,8 @@
 # One drive cycle through the ROS 2 nodes (profile, plant, estimator, controller,
 # energy_monitor), in lock-step simulated time. See --help.
 set -euo pipefail
+# USR1 and USR2 mean nothing here: ignored from the start (no trap: see the run's timeout)
+trap '' USR1 USR2
 
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 # the accepted names, from the one list (ibev_msgs_py.catalogue: standard library only, so
@@ -320,7 +322,8 @@ reap() {  # index, status: record a child's end
       say "error: $name (pid $pid) $(describe_exit "$name" "$rc")"
     elif [ -z "$GRACE_TIMER" ] && [ "$STOPPING" = 0 ]; then
       say "error: $name (pid $pid) $(describe_exit "$name" "$rc"); giving the other nodes $GRACE_S s (IBEV_FAULT_GRACE_S) to go safe and exit"
-      ( sleep "$GRACE_S"; kill -USR2 $$ 2>/dev/null ) >/dev/null 2>&1 </dev/null &
+      # a child the main loop waits for, not a signal: see the timeout's comment below
+      ( exec sleep "$GRACE_S" ) >/dev/null 2>&1 </dev/null &
       GRACE_TIMER=$!
     else
       say "error: $name (pid $pid) $(describe_exit "$name" "$rc")"
@@ -412,8 +415,6 @@ stop_timer() {  # pid of a "( sleep; kill )" timer subshell
 INTERRUPTED=""; TIMED_OUT=0; GRACE_OVER=0; WATCHDOG=""; GRACE_TIMER=""; REPORTER=""
 trap 'INTERRUPTED=INT' INT
 trap 'INTERRUPTED=TERM' TERM
-trap 'TIMED_OUT=1' USR1
-trap 'GRACE_OVER=1' USR2
 # safety net: whatever ends this script, no child outlives it
 trap 'for p in $(running); do kill -KILL "$p" 2>/dev/null || true; done; stop_timer "$WATCHDOG"; stop_timer "$GRACE_TIMER"; stop_timer "$REPORTER"' EXIT
 
@@ -428,8 +429,13 @@ if [ "$PLANT_SRC" = external ]; then
   start driver_wait "$BIN/python" -m ibev_energy.monitor.driver_wait --timeout-s "$DRIVER_TIMEOUT_S" "${ROS_ARGS[@]}"
 fi
 
-# (the timers' output goes to /dev/null: a lingering sleep must not hold the caller's pipes)
-( sleep "$TIMEOUT_S"; kill -USR1 $$ 2>/dev/null ) >/dev/null 2>&1 </dev/null &
+# The run's timeout and the fault grace period are sleeping children that the main loop's
+# `wait -n` waits for with the nodes: when one ends, its time is up. Not a signal to this
+# script: bash 5.2 aborts a script (exit 2, "trap: line 2: unexpected EOF while looking for
+# matching `)'") when a trap runs while it parses a $(...), which this script does all the
+# time (docs/testing.md). The timers' output goes to /dev/null: a lingering sleep must not
+# hold the caller's pipes.
+( exec sleep "$TIMEOUT_S" ) >/dev/null 2>&1 </dev/null &
 WATCHDOG=$!
 # progress lines go to stderr and run.log (the caller's stdout gets only the run directory)
 ( trap - INT TERM USR1 USR2 EXIT; report_progress ) </dev/null &
@@ -449,9 +455,12 @@ while :; do
   fi
   done_pid=""
   set +e
-  wait -n -p done_pid "${alive[@]}"; rc=$?   # returns early (done_pid unset) on a signal
+  # returns early (done_pid unset) on a signal; the timers are waited for with the nodes
+  wait -n -p done_pid "${alive[@]}" "$WATCHDOG" ${GRACE_TIMER:+"$GRACE_TIMER"}; rc=$?
   set -e
   [ -n "${done_pid:-}" ] || continue
+  [ "$done_pid" = "$WATCHDOG" ] && TIMED_OUT=1
+  [ "$done_pid" = "$GRACE_TIMER" ] && GRACE_OVER=1
   for i in "${!PIDS[@]}"; do [ "${PIDS[$i]}" = "$done_pid" ] && reap "$i" "$rc"; done
 done
 [ -n "$INTERRUPTED" ] && say "interrupted by SIG$INTERRUPTED: stopping the nodes"

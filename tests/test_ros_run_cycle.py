@@ -224,3 +224,59 @@ def test_external_plant_with_a_driver_process_runs_accounted(tmp_path, ros_env):
     assert_realtime_run_accounted(rep, latency_of(driver.out_path.read_text()),
                                   run.err_path.read_text())
     assert "driver_wait: driver found" in (out / "run.log").read_text()
+
+
+@pytest.mark.ros
+@pytest.mark.slow
+def test_signals_that_are_not_a_stop_do_not_end_a_run(tmp_path, ros_env):
+    """run_cycle.sh ends a run on INT or TERM only. Its timeout and fault grace period are
+    children it waits for, not signals to itself: bash 5.2 aborts a script (exit 2) when a
+    trap runs while it parses a command substitution. USR1 and USR2 sent all through a run
+    change nothing: the run completes, exit 0 (when they were its timers' signals, they
+    stopped the run as timed out, or killed the script)."""
+    import os
+    import signal
+    import time
+    cycle = tmp_path / "short.csv"
+    cycle.write_text("# 3 s: a ramp to 10 km/h, held\ntime_s,speed_kmh\n0,0\n1,10\n3,10\n")
+    out = tmp_path / "usr"
+    run = procs.Child(["bash", str(SCRIPT), "--mode", "composed", "--cycle", str(cycle),
+                       "--no-plots", "--out", str(out)], env=ros_env(),
+                      log_dir=tmp_path / "script", name="run_cycle",
+                      extra_logs=[out / "run.log"])
+    sent = 0
+    try:
+        t_end = time.monotonic() + 600.0
+        while not (out / "run.log").exists():  # the script is past its first lines
+            assert run.running() and time.monotonic() < t_end, run.describe()
+            time.sleep(0.01)
+        while run.running():
+            assert time.monotonic() < t_end, run.describe()
+            try:
+                os.kill(run.pid, signal.SIGUSR1 if sent % 2 else signal.SIGUSR2)
+                sent += 1
+            except ProcessLookupError:
+                break
+            time.sleep(0.005)  # a signal every 5 ms, all through the run
+        assert run.wait(60.0) == 0, run.describe()
+    finally:
+        run.stop()
+    assert sent > 100
+    rep = json.loads((out / "report.json").read_text())
+    assert rep["complete"] is True and rep["last_step"] == rep["end_step"] == 299
+
+
+@pytest.mark.ros
+@pytest.mark.slow
+def test_the_run_timeout_stops_a_run_that_takes_too_long(tmp_path, run_script):
+    """IBEV_RUN_TIMEOUT_S: a realtime flat cycle (15 s) given 4 s is stopped as timed out,
+    exit 1, every node stopped, the report incomplete."""
+    out = tmp_path / "slow"
+    res = run_script(["--time-mode", "realtime", "--mode", "composed", "--no-plots",
+                      "--out", out], IBEV_RUN_TIMEOUT_S="4")
+    assert res.returncode == 1, res.describe()
+    assert "error: timeout after 4 s (IBEV_RUN_TIMEOUT_S); stopping the nodes" in res.stderr
+    rep = json.loads((out / "report.json").read_text())
+    assert rep["complete"] is False and rep["last_step"] < 1499
+    pids = [int(line.split()[1]) for line in (out / "pids").read_text().splitlines()]
+    assert _alive(pids) == []
