@@ -10,8 +10,9 @@ left (``after``), the error it left with and the rows. MODE:
   in this process (the sweep's main loop), as a bug or a Ctrl-C there would;
 * ``thread``: a thread of this process runs while the sweep starts (so it must not fork);
 * ``warm``: no sweep; ``sweep.connect`` starts the local cluster and each worker reports what
-  it holds before its first task (:func:`worker_state`); the JSON has ``workers`` and
-  ``notes`` then.
+  it holds before its first task (:func:`worker_state`) and its timers (:func:`timers`);
+  the JSON has ``workers``, ``notes``, ``scheduler_timers`` and ``config_after`` (this
+  process's Dask settings once ``connect`` has left) then.
 """
 
 import json
@@ -56,12 +57,30 @@ def worker_state():
             "first_run_modules": [m for m in FIRST_RUN_MODULES if m in sys.modules]}
 
 
+def timers(server) -> dict:
+    """A Dask server's periodic callbacks (ms) and, for a worker, whether it samples its
+    stacks (the profile) and the Dask settings it runs with."""
+    import dask
+    out = {"periodic_ms": {k: v.callback_time for k, v in server.periodic_callbacks.items()}}
+    if hasattr(server, "profile_recent"):
+        out["profile"] = bool(dask.config.get("distributed.worker.profile.enabled"))
+        out["config"] = {k: dask.config.get(k) for k in sweep.LOCAL_CLUSTER_CONFIG}
+    return out
+
+
 def warm() -> int:
+    import dask
     notes = []
     with sweep.connect(None, 2, notes.append) as (client, _):
         workers = list(client.run(worker_state).values())
+        for w, t in zip(workers, client.run(lambda dask_worker: timers(dask_worker)).values()):
+            w["timers"] = t
+        sched = client.run_on_scheduler(lambda dask_scheduler: timers(dask_scheduler))
     print(jsonio.dumps({"pid": psutil.Process().pid, "notes": notes, "workers": workers,
-                        "after": children()}, indent=None))
+                        "scheduler_timers": sched, "after": children(),
+                        "config_after": {k: dask.config.get(k)
+                                         for k in sweep.LOCAL_CLUSTER_CONFIG}},
+                       indent=None))
     return 0
 
 

@@ -98,6 +98,30 @@ def test_forked_workers_hold_the_compiled_loop_before_their_first_task(tmp_path)
     assert res["after"] == [] and left == []
 
 
+def test_the_local_cluster_runs_without_dasks_frequent_timers(tmp_path):
+    """Each wake-up of a worker's event loop takes the GIL from its run: a local cluster
+    runs with ``LOCAL_CLUSTER_CONFIG`` (no stack sampling, the tick and the monitors at
+    1-5 s), and the sweep process's own settings are Dask's again afterwards."""
+    from ibev_energy.offline.sweep import LOCAL_CLUSTER_CONFIG
+    res, err, left = _probe("warm", tmp_path)
+    want = {k: v for k, v in LOCAL_CLUSTER_CONFIG.items()}
+    assert len(res["workers"]) == 2
+    for w in res["workers"]:
+        t = w["timers"]
+        assert t["config"] == want and t["profile"] is False, t
+        # Dask's defaults: tick 20 ms, memory monitor 100 ms, system monitor 500 ms
+        assert t["periodic_ms"]["tick"] == 1000, t
+        assert t["periodic_ms"]["memory_monitor"] == 1000, t
+        assert t["periodic_ms"]["monitor"] == 5000, t
+    assert res["scheduler_timers"]["periodic_ms"]["tick"] == 1000, res["scheduler_timers"]
+    # the counter-example: outside the cluster, Dask's own (frequent) settings
+    after = res["config_after"]
+    assert after["distributed.worker.profile.enabled"] is True, after
+    assert after["distributed.admin.tick.interval"] == "20ms", after
+    assert after != want
+    assert res["after"] == [] and left == []
+
+
 @pytest.mark.parametrize("mode,error", [("raise", "RuntimeError"),
                                         ("interrupt", "KeyboardInterrupt")])
 def test_no_worker_outlives_a_sweep_that_stops_in_the_middle(tmp_path, mode, error):

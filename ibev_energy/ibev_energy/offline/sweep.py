@@ -92,6 +92,20 @@ CONNECT_TIMEOUT_S = 30.0
 FORK_START_TIMEOUT_S = 120.0
 #: Seconds the forked local workers have to leave at the end before they are killed.
 FORK_STOP_TIMEOUT_S = 30.0
+#: Dask settings of a local cluster (its scheduler and workers). Each periodic callback
+#: wakes a worker's event loop, which takes the GIL from the run and, with the scheduler,
+#: a core from the other worker: with Dask's defaults (a stack sample every 10 ms, a tick
+#: every 20 ms, system and memory monitors every 0.5 and 0.1 s) a 1-worker run made
+#: ~650 context switches/s, and on 2 cores 200 NEDC runs took 15.0-15.3 s; with these,
+#: ~45/s and 14.4 s (mean run 127 ms, not 133). Assumed harmless: a local sweep has no
+#: dashboard to show the profile or the monitors, and its runs use ~130 MB, so a memory
+#: check every second is soon enough. An external cluster keeps its own settings.
+LOCAL_CLUSTER_CONFIG = {
+    "distributed.worker.profile.enabled": False,
+    "distributed.admin.tick.interval": "1s",
+    "distributed.admin.system-monitor.interval": "5s",
+    "distributed.worker.memory.monitor-interval": "1s",
+}
 
 #: The nested parts of a JSON line (not in CSV or Parquet, not in run_sweep's return).
 _NESTED = ("scenario", "vehicle_design", "vehicle_plant")
@@ -465,6 +479,7 @@ def connect(scheduler: Optional[str], jobs: Optional[int], note,
         finally:
             client.close()
         return
+    import dask
     n = int(jobs or default_jobs())
     tracker_was_running = _resource_tracker_pid() is not None
     try:
@@ -472,13 +487,15 @@ def connect(scheduler: Optional[str], jobs: Optional[int], note,
         if why is None:
             warm_for_runs(engine)
             why = fork_unavailable()  # an import could have started a thread
-        if why is None:
-            with forked_cluster(n, note) as client:
-                yield client, n
-        else:
-            note(f"sweep: local workers spawned, not forked: {why}")
-            with spawned_cluster(n) as client:
-                yield client, n
+        # set before the fork (the children inherit it) and kept for spawned replacements
+        with dask.config.set(LOCAL_CLUSTER_CONFIG):
+            if why is None:
+                with forked_cluster(n, note) as client:
+                    yield client, n
+            else:
+                note(f"sweep: local workers spawned, not forked: {why}")
+                with spawned_cluster(n) as client:
+                    yield client, n
     finally:
         if not tracker_was_running:
             _stop_resource_tracker()
