@@ -17,8 +17,17 @@ from typing import Any, Union
 import numpy as np
 
 
+#: Leaves that are strict JSON as they are (exact types: a subclass takes the long way).
+_AS_IS = frozenset((str, int, bool, type(None)))
+
+
 def json_safe(value: Any) -> Any:
     """NaN/inf -> None, numpy -> Python, tuples -> lists, dict keys -> str (strict JSON)."""
+    kind = type(value)
+    if kind is float:  # the common leaves first: a sweep converts ~800 per run
+        return value if math.isfinite(value) else None
+    if kind in _AS_IS:
+        return value
     if isinstance(value, dict):
         return {str(k): json_safe(v) for k, v in value.items()}
     if isinstance(value, (list, tuple)):

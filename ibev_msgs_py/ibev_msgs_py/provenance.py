@@ -69,7 +69,16 @@ def canonical_json(obj: Any) -> str:
     return json.dumps(_plain(obj), sort_keys=True, separators=(",", ":"), allow_nan=False)
 
 
+#: Leaves kept as they are (exact types; ``hasattr`` on a leaf is the slow part).
+_AS_IS = frozenset((str, int, bool, type(None)))
+
+
 def _plain(obj: Any) -> Any:
+    kind = type(obj)
+    if kind is float:
+        return obj if math.isfinite(obj) else repr(obj)
+    if kind in _AS_IS:
+        return obj
     if isinstance(obj, Mapping):
         return {str(k): _plain(v) for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):
