@@ -124,15 +124,32 @@ base:
 """
 
 
+def _blas_threads(address):
+    """Each worker's BLAS pools (numpy's, then scipy's once loaded): threads per pool."""
+    from distributed import Client
+
+    def pools():
+        from threadpoolctl import threadpool_info
+        return sorted(i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas")
+    with Client(address, timeout="120s") as client:
+        return client.run(pools)
+
+
 @pytest.mark.slow
 def test_scheduler_sweep_equals_the_serial_sweep_bit_for_bit(dask_cluster, tmp_path,
                                                              sweep_checks):
     from ibev_energy.offline.sweep_spec import load_spec
     spec = _spec(tmp_path, SMALL_SPEC)
     out = tmp_path / "out"
+    before = _blas_threads(dask_cluster.address)
     child = _sim(["--sweep", "--spec", spec, "--out", out, "--scheduler",
                   dask_cluster.address, "--batch-s", "0"], tmp_path, "sweep")
     assert child.wait(SWEEP_TIMEOUT_S) == 0, child.describe()
+    # every BLAS pool a run loaded (scipy's comes with its first run) is down to one thread
+    after = _blas_threads(dask_cluster.address)
+    assert all(n == [1, 1] for n in after.values()), after
+    if (os.cpu_count() or 1) > 1:  # the counter-example: a worker's pool before its runs
+        assert all(max(n) > 1 for n in before.values()), before
     scenarios = load_spec(spec).scenarios
     rows = _rows(out)
     assert [r["grid_index"] for r in rows] == list(range(len(scenarios)))

@@ -360,11 +360,16 @@ def _one_blas_thread() -> None:
 
     A worker is one thread by design; the pools (one thread per core) spin between the
     small matrix calls of a run and take the other workers' cores. Measured on 2 cores,
-    200 NEDC runs: forked workers with the pools 0.89x serial, with one thread 1.35x; a
-    run's results are the same bit for bit (the matrices are too small to be split).
+    200 NEDC runs: forked workers with the pools 0.89x serial, with one thread 1.35x; two
+    ``dask worker`` processes whose scipy pool was left at two threads 1.00-1.05x, limited
+    1.66x; a run's results are the same bit for bit (the matrices are too small to be split).
     """
     if not _BLAS_LIMIT:
         from threadpoolctl import threadpool_limits
+        from ibev_energy.offline.scenario import import_cores
+        # a pool is limited only if its library is loaded: scipy's comes with scipy.linalg,
+        # which a spawned or external worker loads in its first run (then it spun on)
+        import_cores()
         _BLAS_LIMIT.append(threadpool_limits(limits=1))
 
 
