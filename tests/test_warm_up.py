@@ -40,25 +40,30 @@ if part == "controller":
                                  i_max_a=700.0, k_c=1.0)
     core = mod.make_core(p, lin)
     if warm:
-        mod.warm_up(core, lin.n_states, p.applied_input)
+        mod.warm_up(core, lin.n_states, p.applied_input, p.k_c)
     def run():
         x = np.array(lin.x_op, dtype=float)  # writable, as a decoded state
         for k in range(3):
             r = 50.0 * k
-            core.step(x, r, 0.2) if p.applied_input else core.step(x, r)
+            if p.applied_input:  # the node's plant/motor callback, then the law
+                core.step(x, r, mod.applied_duty_of({"v_m_v": 40.0 * k, "v_b_v": 310.0}, p.k_c))
+            else:
+                core.step(x, r)
 elif part == "estimator":
     from ibev_estimator import node as mod
     lin = linearize(model)
     p = mod.EstimatorNodeParams(linear_model_path="unused.json", kind=kind, k_c=1.0)
     proto = mod.make_core(p, lin)
     if warm:
-        mod.warm_up(proto)
+        mod.warm_up(proto, p.applied_input, p.k_c)
     def run():
         est = proto.started_at(np.array(lin.x_op, dtype=float))
         y = (10.0, 5.0) if getattr(est, "measures_current", False) else 10.0
         for k in range(3):
-            if k:
-                est.predict(0.3, est.dt_s)
+            if k:  # applied-input kinds: the node's plant/motor callback gives the duty
+                u = (mod.applied_duty_of({"v_m_v": 40.0 * k, "v_b_v": 310.0}, p.k_c)
+                     if p.applied_input else 0.3)
+                est.predict(u, est.dt_s)
             est.update(y)
 else:
     from ibev_plant import node as mod

@@ -196,12 +196,15 @@ def make_core(p: ControllerNodeParams, lin: LinearModel):
     return PiController.from_gains(gains, dt_s, C=design.C, **kw)
 
 
-def warm_up(core: Any, n_states: int, applied: bool) -> None:
-    """Three steps of a copy of ``core`` (at rest, then moving): its kernels are loaded."""
+def warm_up(core: Any, n_states: int, applied: bool, k_c: float = 1.0) -> None:
+    """Three steps of a copy of ``core`` (at rest, then moving), and with ``applied`` the
+    decoding of a ``plant/motor`` sample: their kernels are loaded."""
     c = copy.deepcopy(core)
     x = np.zeros(n_states)
     for r, u_a in ((0.0, math.nan), (100.0, 0.1), (100.0, 0.1)):
         c.step(x, r, u_a) if applied else c.step(x, r)
+    if applied:
+        applied_duty_of({"v_m_v": 10.0, "v_b_v": 300.0}, k_c)
 
 
 class ControllerNode(IbevNode):
@@ -242,7 +245,8 @@ class ControllerNode(IbevNode):
         self.s2o = float(speed_to_output)
         self.labels = tuple(state_names)
         if built:
-            self.warm_up("control law", lambda: warm_up(core, len(self.labels), self.applied))
+            self.warm_up("control law", lambda: warm_up(core, len(self.labels), self.applied,
+                                                             p.k_c))
         self.states: Dict[int, np.ndarray] = {}
         self.refs: Dict[int, float] = {}
         # lqi_ff: applied duty of the drive's samples by stamp; the newest consumed one

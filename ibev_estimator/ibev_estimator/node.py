@@ -161,13 +161,16 @@ def make_core(p: EstimatorNodeParams, lin: LinearModel, x0=None):
     return core
 
 
-def warm_up(core) -> None:
-    """Two periods of a copy of ``core``: its kernels are loaded."""
+def warm_up(core, applied: bool = False, k_c: float = 1.0) -> None:
+    """Two periods of a copy of ``core``, and with ``applied`` the decoding of a
+    ``plant/motor`` sample: their kernels are loaded."""
     est = core.started_at(core.x0)
     y = (0.0, 0.0) if getattr(est, "measures_current", False) else 0.0
     for _ in range(2):
         est.predict(0.0, est.dt_s)
         est.update(y)
+    if applied:
+        applied_duty_of({"v_m_v": 10.0, "v_b_v": 300.0}, k_c)
 
 
 class EstimatorNode(IbevNode):
@@ -190,7 +193,7 @@ class EstimatorNode(IbevNode):
             lin = read_linear_model(self)  # a malformed file: a parameter error (exit 2)
             # designed now, started at x0 when it is known (the first plant/state)
             proto = make_core(p, lin)
-            self.warm_up("estimator", lambda: warm_up(proto))
+            self.warm_up("estimator", lambda: warm_up(proto, p.applied_input, p.k_c))
             core_factory = proto.started_at
             state_names = lin.state_names
             # x0_source x_op: the operating point the filter works about (zeros if the file
