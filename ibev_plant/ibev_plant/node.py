@@ -50,8 +50,10 @@ WATCHDOG_EXIT_STATUS = 3
 #: Start-up left out of the latency line's ``*_settled`` figures (s): the other
 #: nodes' first callbacks (imports, compiled kernels loaded) answer late once.
 LATENCY_SETTLE_S = 1.0
-#: Topics the plant publishes, in the order of one step.
-SAMPLE_TOPICS = (contract.JOINT_STATES, contract.BATTERY, contract.MOTOR,
+#: Topics the plant publishes, in the order of one step: first what the loop waits for
+#: (the estimator's measurement, the applied-input laws' motor current), then what only the
+#: energy monitor takes.
+SAMPLE_TOPICS = (contract.JOINT_STATES, contract.MOTOR, contract.BATTERY,
                  contract.VEHICLE_SPEED, contract.PLANT_STATE)
 
 
@@ -184,10 +186,10 @@ def sample_msgs(stamp_ns: int, m: Any, output_kind: str, capacity_ah: float,
                 outs: Optional[Dict[str, Any]] = None) -> Iterator[Tuple[str, Any]]:
     """The step's contract messages from one ``Measurement`` (topic, message) in publish order.
 
-    A generator, ``plant/joint_states`` first: the estimator's input goes out before the
-    other messages are even built (the lock-step waits on it). ``state()`` gives the true
-    state in ``state_labels`` order (called for the last message only). ``outs`` (topic ->
-    message of an earlier call) are refilled instead of built anew.
+    A generator, in :data:`SAMPLE_TOPICS` order: ``plant/joint_states`` and ``plant/motor``
+    (what the loop waits on) go out before the other messages are even built. ``state()``
+    gives the true state in ``state_labels`` order (called for the last message only).
+    ``outs`` (topic -> message of an earlier call) are refilled instead of built anew.
 
     The measured output y (noisy when noise is on) is the motor joint's velocity for speed
     models and its effort for torque models; the other joint fields are the true values.
@@ -208,11 +210,11 @@ def sample_msgs(stamp_ns: int, m: Any, output_kind: str, capacity_ah: float,
     o = {} if outs is None else outs
     yield contract.JOINT_STATES, convert.joint_states_to_msg(
         stamp_ns, names, pos, vel, eff, out=o.get(contract.JOINT_STATES))
+    yield contract.MOTOR, convert.motor_to_msg(stamp_ns, m.i_m_a, m.v_m_v, m.v_b_v,
+                                               out=o.get(contract.MOTOR))
     yield contract.BATTERY, convert.battery_to_msg(
         stamp_ns, m.v_b_v, m.i_b_a, m.soc_frac, capacity_ah, getattr(m, "temp_c", nan),
         out=o.get(contract.BATTERY))
-    yield contract.MOTOR, convert.motor_to_msg(stamp_ns, m.i_m_a, m.v_m_v, m.v_b_v,
-                                               out=o.get(contract.MOTOR))
     yield contract.VEHICLE_SPEED, convert.speed_to_msg(stamp_ns, m.speed_mps,
                                                        out=o.get(contract.VEHICLE_SPEED))
     yield contract.PLANT_STATE, convert.labelled_to_msg(stamp_ns, state_labels, state(),
@@ -294,6 +296,8 @@ class PlantNode(IbevNode):
             (contract.PLANT_STATE, JointState), (contract.PLANT_ENERGY, JointState),
             (contract.CLOCK, Clock))}
         self._energy_due: Optional[Any] = None  # plant/energy deferred behind the next step
+        # realtime: step k's monitor-only samples, sent once its command is taken
+        self._rest: Optional[Iterator[Tuple[str, Any]]] = None
         self.sub_cmd = self.sub_input(Vector3Stamped, contract.COMMAND, self._on_command,
                                       rejected=self._on_bad_command)
         self.sub_end = self.sub(Header, contract.PROFILE_END, self._on_end)
@@ -393,6 +397,8 @@ class PlantNode(IbevNode):
                 self.u_valid = u
                 if self.latency is not None:
                     self.latency.command_taken(k, time.monotonic_ns())
+            if k == self.k:
+                self._publish_rest()
             return
         self.pending_u = self.u_valid if u is None else u
         self._try_advance()
@@ -434,9 +440,11 @@ class PlantNode(IbevNode):
             self._publish_step(0)
 
     def _publish_step(self, k: int) -> None:
-        """Publish step k: what the lock-step waits for first (``plant/joint_states`` for
-        the estimator, ``clock`` for the profile), then the deferred ``plant/energy`` of
-        step k-1, then the samples only the energy monitor takes."""
+        """Publish step k: what the loop waits for first (``plant/joint_states`` for the
+        estimator, ``clock`` for the profile in sim mode, ``plant/motor``), then the deferred
+        ``plant/energy`` of step k-1 and the samples only the energy monitor takes; in
+        realtime those last go out once the command of step k is taken (or at the next
+        tick), so that the loop's answer does not wait behind them."""
         self.k = k
         stamp = self._stamp(k)
         msgs = sample_msgs(stamp, self.core.measure(), self.output_kind, self.capacity_ah,
@@ -447,9 +455,20 @@ class PlantNode(IbevNode):
         self.pubs[name].publish(msg)
         if self.pub_clock is not None:
             self.pub_clock.publish(convert.clock_to_msg(stamp, out=self._outs[contract.CLOCK]))
+        name, msg = next(msgs)  # plant/motor
+        self.pubs[name].publish(msg)
+        self._rest = msgs
+        if self.params.time_mode == "sim" or k == 0:  # the estimator's x0: plant/state of step 0
+            self._publish_rest()
+
+    def _publish_rest(self) -> None:
+        """The deferred ``plant/energy`` and the rest of step k's samples, if still due.
+        Called before anything changes the plant's state (the state message reads it)."""
         self._publish_energy()
-        for name, msg in msgs:
-            self.pubs[name].publish(msg)
+        rest, self._rest = self._rest, None
+        if rest is not None:
+            for name, msg in rest:
+                self.pubs[name].publish(msg)
 
     def _true_state(self) -> np.ndarray:
         return np.asarray(self.core.state_as(list(self.state_labels)), dtype=np.float64)
@@ -493,17 +512,20 @@ class PlantNode(IbevNode):
             self._publish_step(self.k + 1)
 
     def _on_tick(self) -> None:
+        self._publish_rest()  # step k was not answered in time: its samples go out now
         grade = self.grades.pop(self._stamp(self.k), 0.0) if self.sub_grade is not None else 0.0
+        # plant/energy goes out with the rest of the next step's samples, after its command
         if self.watchdog.tripped:
-            self._integrate(self.safe_u, grade, hold=False)
+            self._integrate(self.safe_u, grade, hold=False, defer_energy=True)
         else:
-            self._integrate(self.u_valid, grade)
+            self._integrate(self.u_valid, grade, defer_energy=True)
         if self._is_last(self.k):
             self._end()
             return
         self._publish_step(self.k + 1)
 
     def _end(self) -> None:
+        self._publish_rest()
         if self.latency is not None:
             self.latency.finish(time.monotonic_ns())
             print(format_line(dict(node=self.get_fully_qualified_name(),
