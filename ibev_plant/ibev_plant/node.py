@@ -50,6 +50,11 @@ WATCHDOG_EXIT_STATUS = 3
 #: Start-up left out of the latency line's ``*_settled`` figures (s): the other
 #: nodes' first callbacks (imports, compiled kernels loaded) answer late once.
 LATENCY_SETTLE_S = 1.0
+#: Realtime: ``plant/start`` goes out this long (rounded up to whole periods) before the
+#: sample of step 0, so that the other nodes take the start before step 0 comes. Taking it
+#: costs each node 0.4-0.7 ms (measured, composed at 100 Hz); with step 0 right behind the
+#: start, step 0 was answered 14-17 ms late.
+START_LEAD_S = 0.02
 #: Topics the plant publishes, in the order of one step: first what the loop waits for
 #: (the estimator's measurement, the applied-input laws' motor current), then what only the
 #: energy monitor takes.
@@ -298,6 +303,7 @@ class PlantNode(IbevNode):
         self._energy_due: Optional[Any] = None  # plant/energy deferred behind the next step
         # realtime: step k's monitor-only samples, sent once its command is taken
         self._rest: Optional[Iterator[Tuple[str, Any]]] = None
+        self._lead_ticks = 0  # realtime: timer ticks left before step 0
         self.sub_cmd = self.sub_input(Vector3Stamped, contract.COMMAND, self._on_command,
                                       rejected=self._on_bad_command)
         self.sub_end = self.sub(Header, contract.PROFILE_END, self._on_end)
@@ -429,15 +435,15 @@ class PlantNode(IbevNode):
             self.pub_start.publish(convert.start_to_msg(0))
             self._publish_step(0)
         else:
-            self.t0_ns = self.get_clock().now().nanoseconds
-            # the timer first: its ticks keep to t_0 + k * dt, however long step 0 takes
-            # (no tick runs before this callback returns); the latency figures' grid starts
-            # with it, on the steady clock
-            self.latency.start(time.monotonic_ns())
+            # step 0 is the timer's lead-th tick: its ticks keep to t_0 + k * dt, and the
+            # latency figures' grid starts at t_0, on the steady clock
+            lead = max(1, math.ceil(START_LEAD_S * 1e9 / self.dt_ns))
+            self._lead_ticks = lead
+            self.t0_ns = self.get_clock().now().nanoseconds + lead * self.dt_ns
+            self.latency.start(time.monotonic_ns() + lead * self.dt_ns)
             self.create_timer(self.dt_ns * 1e-9, self.guard(self._on_tick))
             # the start protocol: t_0 goes out (latched) before the first sample
             self.pub_start.publish(convert.start_to_msg(self.t0_ns))
-            self._publish_step(0)
 
     def _publish_step(self, k: int) -> None:
         """Publish step k: what the loop waits for first (``plant/joint_states`` for the
@@ -512,6 +518,11 @@ class PlantNode(IbevNode):
             self._publish_step(self.k + 1)
 
     def _on_tick(self) -> None:
+        if self.k < 0:  # realtime start: step 0 at the lead-th tick (t_0)
+            self._lead_ticks -= 1
+            if self._lead_ticks <= 0:
+                self._publish_step(0)
+            return
         self._publish_rest()  # step k was not answered in time: its samples go out now
         grade = self.grades.pop(self._stamp(self.k), 0.0) if self.sub_grade is not None else 0.0
         # plant/energy goes out with the rest of the next step's samples, after its command

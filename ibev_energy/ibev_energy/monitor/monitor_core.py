@@ -671,6 +671,20 @@ class RunMonitor:
                     pass  # a message with other labels: not this run's estimate
         return 1 if limited else 0
 
+    def warm_up(self) -> None:
+        """Two finalised steps of a copy of this core (at rest, the plant's state names for
+        the estimate too): the kernels a step calls (drive quality, the full-load test, the
+        estimation error) are loaded. A live monitor's first finalised step would pay for
+        them otherwise (25 ms measured), in a realtime run in the loop's process."""
+        import copy
+        c = copy.deepcopy(self)
+        names = c._plant_states[0] if c._plant_states is not None else ("omega_m_radps",)
+        st = {n: 0.0 for n in names}
+        mot = {"v_b_v": 300.0, "v_m_v": 10.0, "i_m_a": 1.0}
+        for k in range(2):
+            c._quality_step(k, {"speed_mps": 1.0}, {"speed_mps": 1.0}, mot, {"u_c": 0.1},
+                            st, dict(st), {"motor_omega_radps": 10.0})
+
     def _make_ee(self, st: Dict[str, float], est: Dict[str, float]) -> None:
         from ibev_energy.metrics.estimation_error import EstimationError
         if self._plant_states is not None:

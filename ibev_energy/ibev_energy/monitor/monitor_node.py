@@ -176,6 +176,15 @@ class MonitorNodeParams:
         return sc
 
 
+def warm_up(core: Any) -> None:
+    """Build one report, finalise two steps on a copy of ``core`` (``RunMonitor.warm_up``)
+    and decode one default message of every recorded type the rosbags way."""
+    core.snapshot()
+    core.warm_up()
+    for _, msgtype in bagio.recorded_topics():
+        bagio.deserialize(serialize_message(_msg_class(msgtype)()), msgtype)
+
+
 def _msg_class(msgtype: str):
     pkg, _, name = msgtype.split("/")
     return getattr(importlib.import_module(f"{pkg}.msg"), name)
@@ -257,9 +266,11 @@ class EnergyMonitor(IbevNode):
                             else gate.wrap(callback))
             self.subs.append(self.create_subscription(_msg_class(msgtype), name,
                                                       self.guard(callback), qos, raw=True))
-        # the first report imports the report's key order and its metrics (0.4-1.5 s): now,
-        # not in the first publish, which in a composed realtime run would stall the loop
-        self.warm_up("report", self.core.snapshot)
+        # the first report imports the report's key order and its metrics (0.4-1.5 s), the
+        # first finalised step loads its kernels, the first message of a type the fast
+        # decoder declines builds its rosbags decoder (13 ms for reference/end): now, not in
+        # a callback, which in a composed realtime run would stall the loop
+        self.warm_up("report", lambda: warm_up(self.core))
         steady = Clock(clock_type=ClockType.STEADY_TIME)
         self.create_timer(p.publish_period_s, self.guard(self._publish_indices), clock=steady)
         self.create_timer(p.flush_period_s, self.guard(self.recorder.flush), clock=steady)

@@ -147,7 +147,10 @@ class IbevNode(Node):
         the first callback of a realtime run answers the first samples up to a second late."""
         t0 = time.perf_counter()
         steps()
-        self.get_logger().debug(f"{what}: warmed up in {(time.perf_counter() - t0) * 1e3:.0f} ms")
+        # info, not debug: rclpy's logger finds its caller's module by scanning the modules
+        # imported since its last call (inspect.getmodule), and the warm-up imports ~1000
+        # (numba): the first info line after it took 50-130 ms, at the start of the run
+        self.get_logger().info(f"{what}: warmed up in {(time.perf_counter() - t0) * 1e3:.0f} ms")
 
     @contextlib.contextmanager
     def config_file(self, name: str, accepted: str):
