@@ -65,6 +65,19 @@ elif part == "estimator":
                      if p.applied_input else 0.3)
                 est.predict(u, est.dt_s)
             est.update(y)
+elif part == "monitor":
+    from ibev_energy.monitor.monitor_core import MonitorConfig, RunMonitor
+    from ibev_energy.monitor.monitor_synth import SynthSpec, synthetic_run
+    spec = SynthSpec(n_steps=60)
+    mon = RunMonitor(MonitorConfig(rate_hz=spec.rate_hz, scenario={"plant": model},
+                                   window_steps=20))
+    mon.snapshot()  # the node builds one report at construction either way
+    if warm:
+        mon.warm_up()
+    msgs = list(synthetic_run(spec))
+    def run():
+        for topic, msg in msgs:  # steps finalised as they leave the window
+            mon.feed(topic, msg)
 else:
     from ibev_plant import node as mod
     p = mod.PlantNodeParams(model=model)
@@ -80,13 +93,17 @@ else:
             core.step(u, grade_frac=0.0)
 before = loaded()
 run()
-print(json.dumps({"before": before, "after": loaded()}))
+out = {"before": before, "after": loaded()}
+if part == "monitor":
+    from ibev_msgs_py.jsonio import json_safe
+    out["report"] = json_safe(mon.report(complete=True))
+print(json.dumps(out))
 """
 
 CASES = [("controller", "lqi_ff", "IMK-1"), ("controller", "pi", "IMK-1"),
          ("controller", "lqi", "IMK-4"), ("estimator", "kalman_im", "IMK-1"),
          ("estimator", "luenberger4", "IMK-1"), ("estimator", "kalman_tv", "IMK-4"),
-         ("plant", "-", "IMK-1"), ("plant", "-", "IMT-3")]
+         ("plant", "-", "IMK-1"), ("plant", "-", "IMT-3"), ("monitor", "-", "IMK-1")]
 
 
 def _loaded(part, kind, model, warm):
@@ -103,7 +120,15 @@ def test_a_warmed_up_core_loads_nothing_in_its_first_steps(part, kind, model):
     assert got["after"] == got["before"], got
 
 
-@pytest.mark.parametrize("part,kind,model", [CASES[0], CASES[3], CASES[6]])
+@pytest.mark.parametrize("part,kind,model", [CASES[0], CASES[3], CASES[6], CASES[8]])
 def test_without_the_warm_up_the_first_steps_load_kernels(part, kind, model):
     got = _loaded(part, kind, model, warm=False)
     assert got["after"] > got["before"], got
+
+
+def test_the_monitors_warm_up_leaves_its_report_as_it_was():
+    """The monitor warms up on a copy of its core: the report of a run is the same."""
+    warm = _loaded("monitor", "-", "IMK-1", warm=True)["report"]
+    cold = _loaded("monitor", "-", "IMK-1", warm=False)["report"]
+    assert warm["steps"] == 60 and warm["drive_quality"]["dq_steps"] == 60, warm
+    assert warm == cold
