@@ -59,7 +59,8 @@ from std_msgs.msg import Header
 
 from ibev_msgs_py import catalogue, contract, convert
 from ibev_msgs_py.linear_model import LinearModel
-from ibev_msgs_py.validate import Rejected, applied_duty_of, oldest_unanswered, select_labels
+from ibev_msgs_py.validate import (Rejected, applied_duty_of, oldest_unanswered, select_labels,
+                                   warm_up_applied_duty)
 from ibev_msgs_py.ros import (IbevNode, TIME_MODES, matched_pubs, matched_subs, node_main,
                               param, read_linear_model, validate_fields)
 from ibev_controller.lqi import STANDSTILL_MPS
@@ -204,7 +205,7 @@ def warm_up(core: Any, n_states: int, applied: bool, k_c: float = 1.0) -> None:
     for r, u_a in ((0.0, math.nan), (100.0, 0.1), (100.0, 0.1)):
         c.step(x, r, u_a) if applied else c.step(x, r)
     if applied:
-        applied_duty_of({"v_m_v": 10.0, "v_b_v": 300.0}, k_c)
+        warm_up_applied_duty(k_c)
 
 
 class ControllerNode(IbevNode):

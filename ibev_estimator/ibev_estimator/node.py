@@ -69,7 +69,7 @@ from std_msgs.msg import Header
 from ibev_msgs_py import catalogue, contract, convert
 from ibev_msgs_py.linear_model import LinearModel
 from ibev_msgs_py.validate import (Rejected, applied_duty_of, motor_output, oldest_unanswered,
-                                   select_labels)
+                                   select_labels, warm_up_applied_duty)
 from ibev_msgs_py.ros import (IbevNode, TIME_MODES, matched_pubs, matched_subs, node_main,
                               param, read_linear_model, validate_fields)
 
@@ -170,7 +170,7 @@ def warm_up(core, applied: bool = False, k_c: float = 1.0) -> None:
         est.predict(0.0, est.dt_s)
         est.update(y)
     if applied:
-        applied_duty_of({"v_m_v": 10.0, "v_b_v": 300.0}, k_c)
+        warm_up_applied_duty(k_c)
 
 
 class EstimatorNode(IbevNode):

@@ -17,8 +17,9 @@ from typing import Any, Union
 import numpy as np
 
 
-#: Leaves that are strict JSON as they are (exact types: a subclass takes the long way).
-_AS_IS = frozenset((str, int, bool, type(None)))
+#: Leaves that are JSON as they are (exact types: a subclass takes the long way); also
+#: ``provenance.canonical_json``'s.
+PLAIN_LEAF_TYPES = frozenset((str, int, bool, type(None)))
 
 
 def json_safe(value: Any) -> Any:
@@ -26,7 +27,7 @@ def json_safe(value: Any) -> Any:
     kind = type(value)
     if kind is float:  # the common leaves first: a sweep converts ~800 per run
         return value if math.isfinite(value) else None
-    if kind in _AS_IS:
+    if kind in PLAIN_LEAF_TYPES:
         return value
     if isinstance(value, dict):
         return {str(k): json_safe(v) for k, v in value.items()}

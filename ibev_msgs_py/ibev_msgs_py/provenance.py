@@ -16,6 +16,8 @@ from importlib import metadata
 from pathlib import Path
 from typing import Any, Dict, Mapping, Optional
 
+from ibev_msgs_py.jsonio import PLAIN_LEAF_TYPES
+
 #: Distributions whose versions change results (ours and the numerical stack).
 PACKAGES = ("ibev_msgs_py", "ibev_profiles", "ibev_plant", "ibev_estimator", "ibev_controller",
             "ibev_energy", "numpy", "scipy", "control", "filterpy", "numba")
@@ -69,15 +71,11 @@ def canonical_json(obj: Any) -> str:
     return json.dumps(_plain(obj), sort_keys=True, separators=(",", ":"), allow_nan=False)
 
 
-#: Leaves kept as they are (exact types; ``hasattr`` on a leaf is the slow part).
-_AS_IS = frozenset((str, int, bool, type(None)))
-
-
 def _plain(obj: Any) -> Any:
     kind = type(obj)
     if kind is float:
         return obj if math.isfinite(obj) else repr(obj)
-    if kind in _AS_IS:
+    if kind in PLAIN_LEAF_TYPES:  # hasattr on a leaf is the slow part
         return obj
     if isinstance(obj, Mapping):
         return {str(k): _plain(v) for k, v in obj.items()}

@@ -492,6 +492,12 @@ def applied_duty_of(values: Mapping[str, float], k_c: float) -> float:
     return u_a
 
 
+def warm_up_applied_duty(k_c: float) -> None:
+    """Decode one plausible ``plant/motor`` sample with :func:`applied_duty_of`: a process's
+    first call loads its compiled kernel (4.7-5.7 ms, measured in a realtime callback)."""
+    applied_duty_of({"v_m_v": 10.0, "v_b_v": 300.0}, k_c)
+
+
 def motor_output(values: Mapping[str, float], field: str,
                  topic: str = contract.JOINT_STATES) -> float:
     """The measured output y: the motor joint's ``velocity`` or ``effort`` (finite).
