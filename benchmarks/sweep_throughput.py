@@ -10,17 +10,22 @@ The sweep: ``--runs`` NEDC runs cycling through the six speed models (SMK-1, SMK
 IMK-1..4; Kalman filter, measurement noise, a seed per pass through the models). It is run
 three ways, and each is timed from the first run submitted to the last result written:
 
-* ``local`` (first, while this process has not loaded the compiled loop yet):
-  ``ibev_energy.offline.sweep.run_sweep`` with ``--jobs`` local single-thread workers. The
-  sweep loads the compiled loop in this process, forks its workers from it and starts a
-  scheduler; all of that is inside the time, as an ``ibev-sim --sweep`` pays it every time.
-  (Where forking is refused, ``run_sweep`` spawns a LocalCluster instead: then each worker's
-  start and first load are inside. The JSON's ``local_workers`` says which ran.)
+* ``local``: ``ibev_energy.offline.sweep.run_sweep`` with ``--jobs`` local single-thread
+  workers, in a fresh child process (this script with ``--local-round``), as an
+  ``ibev-sim --sweep`` runs it: the sweep loads the compiled loop in that process, forks
+  its workers from it and starts a scheduler, all inside the time. (Where forking is
+  refused, ``run_sweep`` spawns a LocalCluster instead: then each worker's start and first
+  load are inside. The JSON's ``local_workers`` says which ran.)
 * ``serial``: ``run_scenario(sc, engine="fast")`` in a loop in this process, after one
   untimed warm-up (the compiled loop loaded);
 * ``scheduler``: ``run_sweep`` against ``dask scheduler`` and ``--jobs`` ``dask worker``
   processes on 127.0.0.1 started beforehand (their start is outside the time: they are a
   service that outlives sweeps; their first compiled-loop load is inside).
+
+The speed of a shared machine drifts by 10-30 % within minutes, more than the difference
+being measured, so ``local`` and ``serial`` alternate for ``--rounds`` rounds (local, then
+serial) and each round gives its own ratio; the headline ratio is the median of the rounds'
+ratios, the times are the medians of the rounds' times. ``scheduler`` runs once, after.
 
 Printed: runs/s of each and the ratio to serial, the peak RSS (VmHWM) of every worker, and
 whether the three agree on every energy bit for bit. The last line is one JSON object.
@@ -134,7 +139,7 @@ def run_serial(scs):
     from ibev_energy.offline import fastloop
     from ibev_energy.offline.runner import run_scenario
     from ibev_msgs_py.jsonio import json_safe
-    fastloop.warm_up()
+    fastloop.warm_up()  # once per process; a no-op after the first round
     t0 = time.perf_counter()
     rows = [json_safe(run_scenario(sc, engine="fast").report) for sc in scs]
     return time.perf_counter() - t0, rows
@@ -150,6 +155,27 @@ def run_local(scs, jobs, out):
     finally:
         peaks, kind = watch.stop()
     return took, rows, peaks, kind
+
+
+def local_round(runs, jobs, out):
+    """One ``local`` sweep in a fresh process (this script with ``--local-round``): a
+    sweep process that has run a Dask client before would spawn its workers, not fork them.
+    Returns what :func:`run_local` does, the rows reduced to their energies, and the number
+    of failed runs."""
+    proc = subprocess.run([sys.executable, __file__, "--runs", str(runs), "--jobs", str(jobs),
+                           "--local-round", str(out)], capture_output=True, text=True,
+                          timeout=SWEEP_TIMEOUT_S)
+    if proc.returncode != 0:
+        raise RuntimeError(f"local round exited {proc.returncode}:\n{proc.stderr[-4000:]}")
+    res = json.loads(proc.stdout.strip().splitlines()[-1])
+    return (res["took_s"], [tuple(e) for e in res["energies"]], res["peaks_mb"], res["kind"],
+            res["failed"])
+
+
+def median(xs):
+    ys = sorted(xs)
+    mid = len(ys) // 2
+    return ys[mid] if len(ys) % 2 else 0.5 * (ys[mid - 1] + ys[mid])
 
 
 def run_scheduler(scs, jobs, out, base):
@@ -191,14 +217,25 @@ def main(argv=None) -> int:
     ap.add_argument("--jobs", type=int, default=2, help="workers of both clusters (default 2)")
     ap.add_argument("--out", default=None, help="folder for the sweeps' outputs (default: "
                                                 "a temporary one, removed)")
+    ap.add_argument("--rounds", type=int, default=3,
+                    help="alternating local and serial sweeps (default 3)")
+    ap.add_argument("--local-round", default=None, help=argparse.SUPPRESS)
     ap.add_argument("--watch-children", type=int, default=None, help=argparse.SUPPRESS)
     ap.add_argument("--period-s", type=float, default=0.2, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.watch_children is not None:
         watch_children(args.watch_children, args.period_s)
         return 0
-    if args.runs < 1 or args.jobs < 1:
-        ap.error("--runs and --jobs: accepted integers >= 1")
+    if args.runs < 1 or args.jobs < 1 or args.rounds < 1:
+        ap.error(f"--runs {args.runs}, --jobs {args.jobs}, --rounds {args.rounds}: "
+                 f"accepted integers >= 1")
+    if args.local_round is not None:
+        took, rows, peaks, kind = run_local(scenarios(args.runs), args.jobs,
+                                            Path(args.local_round))
+        print(json.dumps({"took_s": took, "energies": energies(rows), "peaks_mb": peaks,
+                          "kind": kind,
+                          "failed": sum(1 for r in rows if r.get("error"))}))
+        return 0
     tmp = None
     if args.out is None:
         tmp = tempfile.TemporaryDirectory(prefix="ibev-sweep-bench-")
@@ -208,31 +245,49 @@ def main(argv=None) -> int:
         base.mkdir(parents=True, exist_ok=True)
     try:
         scs = scenarios(args.runs)
-        # local first: its sweep loads the compiled loop in this process, as ibev-sim does
-        local_s, local_rows, local_rss, local_kind = run_local(scs, args.jobs, base / "local")
-        serial_s, serial_rows = run_serial(scs)
+        rounds = []  # (local_s, serial_s)
+        serial_rows = local_energies = None
+        local_rss, kinds, local_failed, equal = [], set(), 0, True
+        for i in range(args.rounds):
+            took, e_local, peaks, kind, failed = local_round(args.runs, args.jobs,
+                                                             base / f"local{i}")
+            local_rss, local_energies = peaks, e_local
+            local_failed += failed
+            kinds.add(kind)
+            serial_s, serial_rows = run_serial(scs)
+            equal = equal and e_local == energies(serial_rows)
+            rounds.append((took, serial_s))
+            print(f"  round {i + 1}/{args.rounds}: local {took:.1f} s, serial {serial_s:.1f} s"
+                  f" ({serial_s / took:.2f} x)", flush=True)
         sched_s, sched_rows, sched_rss = run_scheduler(scs, args.jobs, base / "scheduler",
                                                        base / "cluster")
     finally:
         if tmp is not None:
             tmp.cleanup()
     n = len(scs)
+    local_s = median([r[0] for r in rounds])
+    serial_s = median([r[1] for r in rounds])
+    local_kind = " and ".join(sorted(kinds))
     res = {
         "runs": n, "jobs": args.jobs, "cycle": "nedc", "models": list(SPEED_MODELS),
+        "rounds": args.rounds,
         "serial_s": serial_s, "local_s": local_s, "scheduler_s": sched_s,
         "serial_runs_per_s": n / serial_s, "local_runs_per_s": n / local_s,
         "scheduler_runs_per_s": n / sched_s,
-        "ratio_local_vs_serial": serial_s / local_s,
+        "ratio_local_vs_serial": median([s_ / l_ for l_, s_ in rounds]),
         "ratio_scheduler_vs_serial": serial_s / sched_s,
+        "serial_s_rounds": [r[1] for r in rounds], "local_s_rounds": [r[0] for r in rounds],
+        "ratio_local_vs_serial_rounds": [s_ / l_ for l_, s_ in rounds],
         "local_workers": local_kind, "peak_rss_mb_local_workers": local_rss,
         "peak_rss_mb_scheduler_workers": sched_rss,
         "failed": {"serial": 0,
-                   "local": sum(1 for r in local_rows if r.get("error")),
+                   "local": local_failed,
                    "scheduler": sum(1 for r in sched_rows if r.get("error"))},
-        "energies_equal": energies(serial_rows) == energies(local_rows) == energies(sched_rows),
+        "energies_equal": equal and local_energies == energies(sched_rows),
         "cpu_count": os.cpu_count(),
     }
-    print(f"{n} NEDC runs, {args.jobs} workers (local workers {local_kind})")
+    print(f"{n} NEDC runs, {args.jobs} workers (local workers {local_kind}); medians of "
+          f"{args.rounds} round(s)")
     for name in ("serial", "local", "scheduler"):
         ratio = "" if name == "serial" else \
             f"  ({res[f'ratio_{name}_vs_serial']:.2f} x serial)"

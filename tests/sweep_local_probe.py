@@ -61,7 +61,10 @@ def timers(server) -> dict:
     """A Dask server's periodic callbacks (ms) and, for a worker, whether it samples its
     stacks (the profile) and the Dask settings it runs with."""
     import dask
-    out = {"periodic_ms": {k: v.callback_time for k, v in server.periodic_callbacks.items()}}
+    out = {"periodic_ms": {k: v.callback_time for k, v in server.periodic_callbacks.items()},
+           "http_route_modules": sorted(m for m in sys.modules
+                                        if m.startswith("distributed.http.")
+                                        and m.split(".")[-1] in ("prometheus", "health"))}
     if hasattr(server, "profile_recent"):
         out["profile"] = bool(dask.config.get("distributed.worker.profile.enabled"))
         out["config"] = {k: dask.config.get(k) for k in sweep.LOCAL_CLUSTER_CONFIG}

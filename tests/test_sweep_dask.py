@@ -316,3 +316,23 @@ def test_vehicle_option_runs_one_run_on_a_vehicle_file(heavy_vehicle, capsys):
     assert rc == 2
     assert "needs a leadacid vehicle" in capsys.readouterr().err
     assert math.isfinite(heavy_rep["E4_Wh"])
+
+
+def test_the_throughput_benchmark_pairs_its_rounds_and_agrees_bit_for_bit(tmp_path):
+    """A smoke run of benchmarks/sweep_throughput.py (6 runs, 2 rounds): each round's local
+    sweep and serial sweep give a ratio, the headline is their median, and every way of
+    running gives the serial energies (the figures are the benchmark's business)."""
+    root = Path(__file__).resolve().parents[1]
+    out = procs.run([sys.executable, "benchmarks/sweep_throughput.py", "--runs", "6",
+                     "--rounds", "2", "--out", str(tmp_path)], 600.0, cwd=root)
+    assert out.returncode == 0, out.describe()
+    res = json.loads(out.stdout.strip().splitlines()[-1])
+    assert res["rounds"] == 2 and res["energies_equal"] is True, res
+    assert res["failed"] == {"serial": 0, "local": 0, "scheduler": 0}, res
+    ratios = res["ratio_local_vs_serial_rounds"]
+    assert ratios == [s / l for s, l in zip(res["serial_s_rounds"], res["local_s_rounds"])]
+    assert res["ratio_local_vs_serial"] == pytest.approx(sum(ratios) / 2)  # median of two
+    assert res["local_workers"] == "forked" and len(res["peak_rss_mb_local_workers"]) == 2
+    for key in ("serial_runs_per_s", "local_runs_per_s", "scheduler_runs_per_s",
+                "ratio_scheduler_vs_serial"):
+        assert res[key] > 0, key

@@ -101,7 +101,7 @@ def test_forked_workers_hold_the_compiled_loop_before_their_first_task(tmp_path)
 def test_the_local_cluster_runs_without_dasks_frequent_timers(tmp_path):
     """Each wake-up of a worker's event loop takes the GIL from its run: a local cluster
     runs with ``LOCAL_CLUSTER_CONFIG`` (no stack sampling, the tick and the monitors at
-    1-5 s), and the sweep process's own settings are Dask's again afterwards."""
+    1-5 s, no HTTP routes), and the sweep process's own settings are Dask's again afterwards."""
     from ibev_energy.offline.sweep import LOCAL_CLUSTER_CONFIG
     res, err, left = _probe("warm", tmp_path)
     want = {k: v for k, v in LOCAL_CLUSTER_CONFIG.items()}
@@ -113,11 +113,14 @@ def test_the_local_cluster_runs_without_dasks_frequent_timers(tmp_path):
         assert t["periodic_ms"]["tick"] == 1000, t
         assert t["periodic_ms"]["memory_monitor"] == 1000, t
         assert t["periodic_ms"]["monitor"] == 5000, t
+        assert t["http_route_modules"] == [], t  # no HTTP routes imported before a task
     assert res["scheduler_timers"]["periodic_ms"]["tick"] == 1000, res["scheduler_timers"]
+    assert res["scheduler_timers"]["http_route_modules"] == [], res["scheduler_timers"]
     # the counter-example: outside the cluster, Dask's own (frequent) settings
     after = res["config_after"]
     assert after["distributed.worker.profile.enabled"] is True, after
     assert after["distributed.admin.tick.interval"] == "20ms", after
+    assert "distributed.http.health" in after["distributed.worker.http.routes"], after
     assert after != want
     assert res["after"] == [] and left == []
 

@@ -1,6 +1,7 @@
 """The sweep's journal, outputs, batches and tasks, in this process (no cluster)."""
 
 import json
+import math
 
 import pytest
 
@@ -31,15 +32,26 @@ def test_a_cut_last_line_is_removed_and_bad_lines_skipped(tmp_path):
     again.close()
 
 
-def test_batches_keep_grid_order_and_spread_over_the_workers():
-    items = [(str(i), Scenario(seed=i)) for i in range(40)]  # flat: about 0.16 s each
+def test_batches_keep_grid_order_and_shrink_towards_the_end():
+    items = [(str(i), Scenario(cycle="nedc", seed=i)) for i in range(200)]
+    one_s = sweep.estimate_s(items[0][1])  # 1179 s at 100 Hz
+    assert one_s == pytest.approx(sweep.EST_BUILD_S + sweep.EST_STEP_S["fast"] * 117_900)
     batches = sweep.plan_batches(items, threads=2, batch_s=1.0)
-    assert [k for b in batches for k, _ in b] == [str(i) for i in range(40)]
-    assert max(len(b) for b in batches) <= 5  # 40 runs / (4 tasks x 2 threads)
-    assert all(len(b) >= 5 for b in batches[:-1])
-    assert [len(b) for b in sweep.plan_batches(items, threads=1, batch_s=0.0)] == [1] * 40
-    long = [(str(i), Scenario(cycle="wltc3b", seed=i)) for i in range(6)]
-    assert [len(b) for b in sweep.plan_batches(long, threads=1, batch_s=0.8)] == [1] * 6
+    assert [k for b in batches for k, _ in b] == [str(i) for i in range(200)]
+    sizes = [len(b) for b in batches]
+    assert sizes[0] == math.ceil(1.0 / one_s)  # the longest task: batch_s
+    assert sizes == sorted(sizes, reverse=True)  # guided: never longer than the one before
+    assert sizes[-4:] == [1] * 4  # the last ones spread over both workers run by run
+    # each task closes at the first run that reaches min(batch_s, work left / (4 x 2))
+    left_s = 200 * one_s
+    for n in sizes:
+        target = min(1.0, left_s / (sweep.TASKS_PER_WORKER * 2))
+        assert (n - 1) * one_s < target + 1e-9 and (target - 1e-9 <= n * one_s or n == 1)
+        left_s -= n * one_s
+    assert len(sweep.plan_batches(items[:40], threads=2, batch_s=0.0)) == 40
+    # a reference-engine NEDC run alone is longer than batch_s: one run per task
+    assert [len(b) for b in sweep.plan_batches(items[:6], threads=1, batch_s=1.0,
+                                               engine="reference")] == [1] * 6
     assert sweep.plan_batches([], threads=2) == []
 
 

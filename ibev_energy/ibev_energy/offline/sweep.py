@@ -72,13 +72,17 @@ from ibev_msgs_py.jsonio import json_safe  # noqa: F401 (re-exported)
 
 #: Columns of every row besides the varied parameters (CSV and Parquet order).
 CSV_COLUMNS = REPORT_KEYS + SWEEP_COLUMNS + ("error", "run_key", "vehicle", "design")
-#: Target length of one task (estimated seconds of runs).
+#: Longest task (estimated seconds of runs); tasks shrink towards the end of a sweep.
 BATCH_S = 1.0
-#: Tasks per worker thread at least (load balance at the end, loss when a worker dies).
+#: A task holds at most the remaining estimated work over this many tasks per worker
+#: thread: the last tasks get shorter, down to one run, so every worker finishes close
+#: to the same time (and a dying worker loses little).
 TASKS_PER_WORKER = 4
-#: Cost model of a run for batching: build (linearize, design, filter) + per control step.
-EST_BUILD_S = 0.15
-EST_STEP_S = 4e-6
+#: Cost model of a run for batching: build (linearize, design, filter) + per control step,
+#: by engine. Measured on the 2-core machine: build 0.01 s for a new vehicle, a control
+#: step 0.8-1.4 us in the compiled loop (SMK-1..IMK-4) and 30-33 us in the reference one.
+EST_BUILD_S = 0.01
+EST_STEP_S = {"fast": 1.0e-6, "reference": 32e-6}
 JOURNAL = "journal.jsonl"
 PARQUET_DIR = "runs.parquet"
 PARQUET_PART_ROWS = 1000
@@ -99,8 +103,12 @@ FORK_STOP_TIMEOUT_S = 30.0
 #: ~650 context switches/s, and on 2 cores 200 NEDC runs took 15.0-15.3 s; with these,
 #: ~45/s and 14.4 s (mean run 127 ms, not 133). Assumed harmless: a local sweep has no
 #: dashboard to show the profile or the monitors, and its runs use ~130 MB, so a memory
-#: check every second is soon enough. An external cluster keeps its own settings.
+#: check every second is soon enough. No HTTP routes either: without a dashboard they
+#: serve nothing, and importing them (the Prometheus one looks for a client library) cost
+#: each worker ~0.15 s before its first task. An external cluster keeps its own settings.
 LOCAL_CLUSTER_CONFIG = {
+    "distributed.worker.http.routes": [],
+    "distributed.scheduler.http.routes": [],
     "distributed.worker.profile.enabled": False,
     "distributed.admin.tick.interval": "1s",
     "distributed.admin.system-monitor.interval": "5s",
@@ -411,29 +419,56 @@ def _cycle_duration_s(cycle: str) -> Optional[float]:
         return None
 
 
-def estimate_s(scenario: Scenario) -> float:
+def estimate_s(scenario: Scenario, engine: str = "fast") -> float:
     """Rough seconds of one run for batching (build plus steps; not a promise)."""
     dur = _cycle_duration_s(scenario.cycle)
     steps = 0.0 if dur is None else dur * float(scenario.rate_hz)
-    return EST_BUILD_S + EST_STEP_S * steps
+    return EST_BUILD_S + EST_STEP_S[engine] * steps
 
 
 def plan_batches(items: Sequence[Tuple[str, Scenario]], threads: int,
-                 batch_s: float = BATCH_S) -> List[List[Tuple[str, Scenario]]]:
-    """Consecutive runs grouped into tasks of about ``batch_s`` estimated seconds, with at
-    least :data:`TASKS_PER_WORKER` tasks per thread where there are runs enough."""
-    if not items:
-        return []
-    cap = max(1, math.ceil(len(items) / (TASKS_PER_WORKER * max(1, threads))))
+                 batch_s: float = BATCH_S, engine: str = "fast"
+                 ) -> List[List[Tuple[str, Scenario]]]:
+    """Consecutive runs grouped into tasks, shorter towards the end (guided scheduling).
+
+    A task closes once its estimated seconds reach ``batch_s`` or the estimated seconds
+    of all the runs from its start on, divided by :data:`TASKS_PER_WORKER` x ``threads``.
+    Dask runs tasks in the order they are submitted, so the short ones come last and the
+    workers run out of work together: long tasks keep Dask's overhead low (each costs
+    the sweep process a few ms), the short last ones keep a core from idling at the end.
+
+    Parameters
+    ----------
+    items : sequence of (str, Scenario)
+        ``(run_key, scenario)`` in grid order.
+    threads : int
+        Worker threads of the cluster.
+    batch_s : float
+        Longest task, estimated seconds (0: one run per task).
+    engine : {"fast", "reference"}
+        The runs' engine (its cost model, :data:`EST_STEP_S`).
+
+    Returns
+    -------
+    list of list of (str, Scenario)
+        The tasks; their concatenation is ``items``.
+    """
+    catalogue.accepted("engine", engine, ENGINES)
+    costs = [estimate_s(sc, engine) for _, sc in items]
+    left_s = math.fsum(costs)
+    share = TASKS_PER_WORKER * max(1, int(threads))
     out: List[List[Tuple[str, Scenario]]] = []
     cur: List[Tuple[str, Scenario]] = []
     cost = 0.0
-    for item in items:
+    target = min(batch_s, left_s / share)
+    for item, c in zip(items, costs):
         cur.append(item)
-        cost += estimate_s(item[1])
-        if cost >= batch_s or len(cur) >= cap:
+        cost += c
+        if cost >= target:
             out.append(cur)
+            left_s -= cost
             cur, cost = [], 0.0
+            target = min(batch_s, left_s / share)
     if cur:
         out.append(cur)
     return out
@@ -1043,7 +1078,7 @@ def _execute(todo, engine, code, scheduler, jobs, batch_s, journal, deliver, sce
     """Submit the batches of ``todo`` and take in their results as they finish."""
     from distributed import as_completed
     with connect(scheduler, jobs, note, engine) as (client, threads):
-        batches = plan_batches(todo, threads, batch_s)
+        batches = plan_batches(todo, threads, batch_s, engine)
         note(f"sweep: {len(todo)} runs in {len(batches)} tasks on "
              f"{scheduler or f'a local cluster of {threads} worker(s)'}")
         futures = {client.submit(run_batch, b, engine, code, pure=False): b for b in batches}
