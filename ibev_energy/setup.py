@@ -23,6 +23,7 @@ setup(
             "energy_monitor = ibev_energy.monitor.monitor_node:main",
             "composed = ibev_energy.monitor.composed:main",
             "ibev-sim = ibev_energy.offline.sim_cli:main",
+            "ibev-sweep-plots = ibev_energy.offline.sweep_plots:main",
             "ibev-analyse = ibev_energy.monitor.analyse:main",
             "ibev-check-driver = ibev_energy.monitor.driver_check_cli:main",
             "ibev-reproduce = ibev_energy.paper.reproduce:main",

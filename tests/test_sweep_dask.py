@@ -252,10 +252,17 @@ base:
     assert [(r["seed"], r["vehicle.m_v_kg"]) for r in rows] == [
         (s, m) for s in range(8) for m in (650.0, 750.0)]
     assert all(r["error"] == "" for r in rows)
-    # the same command once more runs nothing
-    third = _sim(args, tmp_path, "sweep-3")
+    # the figures of the finished sweep: one per swept parameter (the seed is a replicate)
+    assert sorted(p.name for p in (out / "plots").iterdir()) == ["vehicle.m_v_kg.png"]
+    assert "sweep plots (energy and drive quality against each swept parameter): 1 in" \
+        in second.stderr, second.describe()
+    # the same command once more runs nothing (and, with --no-plots, draws nothing)
+    for png in (out / "plots").iterdir():
+        png.unlink()
+    third = _sim(args + ["--no-plots"], tmp_path, "sweep-3")
     assert third.wait(SWEEP_TIMEOUT_S) == 0, third.describe()
     assert "16 of 16 runs already in" in third.stderr
+    assert list((out / "plots").iterdir()) == [] and "sweep plots" not in third.stderr
     assert (out / "journal.jsonl").read_bytes() == after
     assert _rows(out) == rows
 

@@ -33,6 +33,8 @@ def test_report_keys_cover_the_issue_fields():
     (["--sweep", "--models", "IMK-1,XYZ"], "'XYZ' not accepted; accepted: SMK-1"),
     (["--sweep", "--seeds", "3-1"], "--seeds: '3-1' not accepted"),
     (["--sweep", "--trace", "a.csv"], "--trace: not accepted with --sweep"),
+    (["--model", "IMK-1", "--cycle", "flat", "--no-plots"],
+     "--no-plots: accepted with --sweep only"),
 ])
 def test_bad_arguments_are_named(argv, needle, capsys):
     with pytest.raises(SystemExit) as exc:
@@ -132,6 +134,8 @@ def test_sweep_writes_jsonl_and_csv(tmp_path, capsys):
         rows = list(csv.DictReader(fh))
     assert len(rows) == 4
     assert float(rows[2]["E4_Wh"]) == pytest.approx(recs[2]["E4_Wh"], rel=1e-12)
+    # the estimator is the one parameter with two values (the seed is a replicate)
+    assert sorted(p.name for p in (out / "plots").iterdir()) == ["estimator.png"]
 
 
 def test_entry_point_help():

@@ -30,6 +30,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import sys
+from pathlib import Path
 from typing import List, Optional, Sequence
 
 from ibev_msgs_py import catalogue
@@ -130,6 +131,10 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--batch-s", type=float, default=None, metavar="S",
                    help="estimated seconds of runs per Dask task (default 1; 0: one run "
                         "per task)")
+    g.add_argument("--no-plots", action="store_true",
+                   help="do not draw OUT/plots/<parameter>.png at the end (energy and drive "
+                        "quality against each swept parameter; ibev-sweep-plots OUT draws "
+                        "them later)")
     return p
 
 
@@ -175,6 +180,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         for opt in ("spec", "scheduler", "jobs", "batch_s"):
             if getattr(args, opt) is not None:
                 parser.error(f"--{opt.replace('_', '-')}: accepted with --sweep only")
+        if args.no_plots:
+            parser.error("--no-plots: accepted with --sweep only")
         if args.cycle is None:
             parser.error("--cycle: required (e.g. flat, nedc, wltc3b or a CSV path)")
         design = args.design_model or args.model
@@ -289,7 +296,20 @@ def _sweep(parser: argparse.ArgumentParser, args) -> int:
                          f"{sweep.JOURNAL}: the same command runs the rest\n")
         return 130
     failed = [r for r in rows if r.get("error")]
-    return 1 if failed or len(rows) < len(plan.scenarios) else 0
+    code = 1 if failed or len(rows) < len(plan.scenarios) else 0
+    if not args.no_plots:
+        from ibev_energy.offline import sweep_plots
+        try:  # the results are written already: a figure that fails loses nothing
+            paths = sweep_plots.write_plots(args.out)
+        except (OSError, ValueError) as exc:
+            sys.stderr.write(f"ibev-sim: error: sweep plots: {exc}\n")
+            return 1
+        if not args.quiet:
+            where = (f"{len(paths)} in {Path(args.out) / sweep_plots.PLOTS_DIR}/" if paths
+                     else "none: no parameter takes two values")
+            sys.stderr.write(f"[ibev-sim] sweep plots (energy and drive quality against each "
+                             f"swept parameter): {where}\n")
+    return code
 
 
 if __name__ == "__main__":  # pragma: no cover
