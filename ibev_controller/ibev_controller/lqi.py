@@ -458,7 +458,7 @@ def _q_over_kept(q_diag: Sequence[float], basis: np.ndarray, n: int, m: int,
 
 def design_lqi(lin: Any, q_diag: Optional[Sequence[float]] = None, r: Optional[float] = None,
                dt_s: float = 0.01, model: Optional[str] = None, law: str = "dlqr",
-               weights: Optional[str] = None) -> LqiDesign:
+               weights: Optional[str] = None, q_int: Optional[float] = None) -> LqiDesign:
     """Design the LQI of (30)-(33) on a linear model.
 
     Steps: (1) eliminate exact rigid directions ``A v = 0, C v = 0`` by a change of basis
@@ -500,6 +500,11 @@ def design_lqi(lin: Any, q_diag: Optional[Sequence[float]] = None, r: Optional[f
         Model name, overriding the one on ``lin`` (selects the paper weights).
     law : str
         ``"dlqr"`` (default) or ``"sampled"``; see the module docstring.
+    q_int : float, optional
+        Weight of the integrator state in Q_z, > 0, replacing the rule's (its last entry:
+        1 under the normalised rules; in model units under ``raw``/``paper_raw``). With
+        ``r`` it moves a design along the rule: more ``q_int``, faster integral action;
+        more ``r``, a gentler duty.
 
     Returns
     -------
@@ -519,6 +524,16 @@ def design_lqi(lin: Any, q_diag: Optional[Sequence[float]] = None, r: Optional[f
     basis = red.T[:, red.kept]
     kept_labels = tuple(red.labels[j] for j in red.kept)
     rule, q, r, notes, scale_info = _weights(dm, basis, kept_labels, q_diag, r, weights)
+    if q_int is not None:
+        if not (float(q_int) > 0.0 and np.isfinite(float(q_int))):
+            raise ValueError(f"q_int: {q_int}, accepted a finite weight > 0")
+        # the integrator's scale is the same in every rule's coordinates: set it after
+        _, s_int, _ = nominal_scales(dm.state_names, dm.x_op, dm.C, dm.output_kind) \
+            if rule in ("normalised", "paper_normalised") else (None, 1.0, None)
+        q = q.copy()
+        q[-1] = float(q_int) / s_int ** 2
+        notes.append(f"q_int = {float(q_int):g} given (the integrator's weight, "
+                     f"{'normalised' if s_int != 1.0 else 'model units'})")
     A_z, B_z = red.augmented(red.kept)
     try:
         K_z = _solve_lqr(A_z, B_z, np.diag(q), r)

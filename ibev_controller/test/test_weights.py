@@ -115,3 +115,24 @@ def test_hold_settles_without_oscillation(model, tmp_path):
     # monotone approach: no dip on the way up, no overshoot after
     assert np.all(np.diff(v[:1500]) >= -1e-6)
     assert np.max(v) <= 60.0 * 1.002
+
+
+@pytest.mark.parametrize("rule", ["normalised", "paper_raw"])
+def test_q_int_and_r_move_a_design_along_its_rule(rule):
+    lin = rigid_op_model()
+    base = design_lqi(lin, dt_s=0.01, weights=rule)
+    same_r = base.r  # the rule's own R_z
+    # the rule's own values given explicitly: the same design, bit for bit
+    q_rule = (1.0 if rule == "normalised" else None)
+    if q_rule is not None:
+        again = design_lqi(lin, dt_s=0.01, weights=rule, q_int=q_rule, r=same_r)
+        assert np.array_equal(again.K_x, base.K_x) and again.K_i == base.K_i
+    # a heavier R_z: a smaller gain; a heavier integrator weight: a larger integral gain
+    gentle = design_lqi(lin, dt_s=0.01, weights=rule, r=10.0 * same_r)
+    assert np.linalg.norm(gentle.K_x) < np.linalg.norm(base.K_x)
+    assert abs(gentle.K_i) < abs(base.K_i)
+    integ = design_lqi(lin, dt_s=0.01, weights=rule, q_int=100.0 * base.q_diag[-1]
+                       if rule == "paper_raw" else 100.0)
+    assert abs(integ.K_i) > abs(base.K_i)
+    with pytest.raises(ValueError, match=r"q_int: -1.0, accepted a finite weight > 0"):
+        design_lqi(lin, dt_s=0.01, weights=rule, q_int=-1.0)

@@ -78,6 +78,9 @@ def test_sampled_values_lie_in_their_ranges(tmp_path):
     ({"axes": {"battery.a0_v": [60.0]}, "base": {"model": "IMK-2"}},
      "'battery.a0_v' is not a parameter of vehicle 'molina_itb3_leadacid'"),
     ({"axes": {"motor.i_max_a": [0.5]}}, "motor.i_max_a = 0.5 is outside the accepted range"),
+    ({"axes": {"lqi_r": [1.0, -2.0]}},
+     "axes.lqi_r[1]: lqi_r: -2.0, accepted a finite weight > 0 or None"),
+    ({"base": {"lqi_q_int": "big"}}, "base.lqi_q_int"),
 ])
 def test_bad_specs_name_the_key_and_what_is_accepted(tmp_path, doc, needle):
     with pytest.raises(SpecError) as exc:
@@ -120,9 +123,11 @@ def test_overrides_are_revalidated_and_k_e_follows_k_t():
 def test_a_scenario_without_vehicle_hashes_as_before():
     sc = Scenario(model="IMK-1", cycle="flat")
     d = dataclasses.asdict(sc)
-    for k in ("vehicle", "overrides", "design"):
+    for k in ("vehicle", "overrides", "design", "lqi_q_int", "lqi_r"):
         d.pop(k)
     assert scenario_fields(sc) == d
+    # the counter-example: a weight given is part of the run's identity
+    assert scenario_fields(Scenario(model="IMK-1", cycle="flat", lqi_r=1.0)) == dict(d, lqi_r=1.0)
     assert Scenario(overrides={"vehicle.m_v_kg": 800, "motor.i_max_a": 600}) == \
         Scenario(overrides=(("motor.i_max_a", 600.0), ("vehicle.m_v_kg", 800.0)))
 
@@ -153,3 +158,11 @@ def test_run_keys_follow_content_not_paths(tmp_path):
     k1 = run_key(Scenario(cycle=str(cyc)), "fast", code)
     cyc.write_text("time_s,speed_kmh\n0,0\n5,30\n")
     assert run_key(Scenario(cycle=str(cyc)), "fast", code) != k1
+
+
+def test_controller_weights_are_axes_of_a_spec(tmp_path):
+    sw = _spec(tmp_path, {"axes": {"lqi_r": [0.5, 2.0], "lqi_q_int": {"min": 1, "max": 4,
+                                                                         "num": 2}}})
+    assert [(sc.lqi_r, sc.lqi_q_int) for sc in sw.scenarios] == [
+        (0.5, 1.0), (0.5, 4.0), (2.0, 1.0), (2.0, 4.0)]
+    assert sw.param_names == ()  # scenario fields, not vehicle parameters

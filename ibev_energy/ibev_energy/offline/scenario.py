@@ -120,9 +120,13 @@ class Scenario:
         ``redesign``: linearization and controller design on the run's vehicle (``vehicle``
         and ``overrides``); ``nominal``: on the design model's default set, as if the
         controller had been designed once for the nominal car.
+    lqi_q_int, lqi_r : float or None
+        The LQI's weights (``lqi``, ``lqi_ff``, and the ``pi`` tuned on it): the integrator's
+        weight in Q_z and R_z, both > 0, in the coordinates of the design's weight rule
+        (normalised: 1 and 1 are the default design, bit for bit). ``None``: the rule's own.
 
-    With ``vehicle`` None and no overrides a run is the run it was before these three
-    fields existed (same objects, same report, same ``params_sha256``).
+    With ``vehicle`` None, no overrides and no weights a run is the run it was before
+    these fields existed (same objects, same report, same ``params_sha256``).
     """
 
     model: str = "IMK-1"
@@ -140,6 +144,8 @@ class Scenario:
     vehicle: Optional[str] = None
     overrides: Tuple[Tuple[str, float], ...] = ()
     design: str = "redesign"
+    lqi_q_int: Optional[float] = None
+    lqi_r: Optional[float] = None
 
     def __post_init__(self):
         # one canonical form (sorted pairs), so equal overrides compare and hash equal
@@ -164,6 +170,12 @@ class Scenario:
             v = getattr(self, name)
             if not (float(v) > 0.0 and math.isfinite(float(v))):
                 raise ValueError(f"{name}: {v!r}, accepted a finite variance > 0")
+        for name in ("lqi_q_int", "lqi_r"):
+            v = getattr(self, name)
+            if v is not None and (isinstance(v, bool) or not isinstance(v, (int, float))
+                                  or not (float(v) > 0.0 and math.isfinite(float(v)))):
+                raise ValueError(f"{name}: {v!r}, accepted a finite weight > 0 or None "
+                                 f"(the design rule's own)")
         if self.grade_frac is not None and not (-0.5 <= float(self.grade_frac) <= 0.5):
             raise ValueError(f"grade_frac: {self.grade_frac!r}, accepted [-0.5, 0.5]")
         dm, pl = self.resolved()
@@ -187,6 +199,9 @@ class Scenario:
             extra += " " + " ".join(f"{k}={v:g}" for k, v in self.overrides)
         if self.vehicle is not None or self.overrides:
             extra += f" design={self.design}"
+        for name in ("lqi_q_int", "lqi_r"):
+            if getattr(self, name) is not None:
+                extra += f" {name}={getattr(self, name):g}"
         return (f"{dm}->{pl} {self.cycle} {self.estimator}/{self.controller}"
                 f"{' noise' if self.noise else ''} seed={self.seed}{extra}")
 
@@ -196,15 +211,17 @@ class Scenario:
         return self.vehicle is None and not self.overrides
 
 
-#: Fields added for vehicles, with the value that means "as before" (left out of hashes).
-_VEHICLE_FIELD_DEFAULTS = (("vehicle", None), ("overrides", ()), ("design", "redesign"))
+#: Fields added later, with the value that means "as before" (left out of hashes).
+_ADDED_FIELD_DEFAULTS = (("vehicle", None), ("overrides", ()), ("design", "redesign"),
+                         ("lqi_q_int", None), ("lqi_r", None))
 
 
 def scenario_fields(scenario: Scenario) -> Dict[str, Any]:
-    """The scenario as a plain dict for records and hashes; the vehicle fields are left
-    out where they hold their defaults, so a run without a vehicle hashes as it always did."""
+    """The scenario as a plain dict for records and hashes; the fields added later (vehicle,
+    weights) are left out where they hold their defaults, so a run without them hashes as it
+    always did."""
     d = asdict(scenario)
-    for name, default in _VEHICLE_FIELD_DEFAULTS:
+    for name, default in _ADDED_FIELD_DEFAULTS:
         if d[name] == default:
             del d[name]
     if "overrides" in d:
@@ -334,8 +351,12 @@ def import_cores() -> None:
     import ibev_profiles.reference  # noqa: F401
 
 
-def make_controller(kind: str, lin, params_plant, dt_s: float, design_model: str):
+def make_controller(kind: str, lin, params_plant, dt_s: float, design_model: str,
+                    q_int: Optional[float] = None, r: Optional[float] = None):
     """The LQI design and the controller object of a run: ``(LqiDesign, controller)``.
+
+    ``q_int``, ``r``: the LQI's integrator weight and R_z in place of those of its default
+    weight rule (:attr:`Scenario.lqi_q_int`, :attr:`Scenario.lqi_r`).
 
     ``lqi``: ``LqiController`` on ``design_lqi(lin)`` (default weighting rule), the paper's
     law, with back-calculation anti-windup on the applied duty the engines hand it (no
@@ -350,6 +371,9 @@ def make_controller(kind: str, lin, params_plant, dt_s: float, design_model: str
     from ibev_controller.lqi import LqiController, design_lqi
     catalogue.accepted("controller", kind, CONTROLLERS)
     design = design_lqi(lin, dt_s=dt_s, model=design_model)
+    if q_int is not None or r is not None:  # the same rule, its weights moved
+        design = design_lqi(lin, dt_s=dt_s, model=design_model, weights=design.weights,
+                            r=r, q_int=q_int)
     mp = params_plant.motor
     # drive side only: below -i_regen_max_a the plant's friction brake supplies the missing
     # braking, so the regen limit is no actuator limit (freezing the integrator there kept
@@ -391,7 +415,8 @@ def build(scenario: Scenario) -> Setup:
     ref = Reference(cyc, dt_s, grade=scenario.grade_frac)
     speed_to_output = float(lin.speed_to_output)
 
-    design, ctl = make_controller(scenario.controller, lin, params_plant, dt_s, dm)
+    design, ctl = make_controller(scenario.controller, lin, params_plant, dt_s, dm,
+                                  q_int=scenario.lqi_q_int, r=scenario.lqi_r)
 
     est = None
     if scenario.estimator != "none":

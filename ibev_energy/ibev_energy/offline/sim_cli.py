@@ -104,6 +104,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--design", choices=DESIGNS, default="redesign",
                    help="redesign: controller designed on the run's vehicle (default); "
                         "nominal: on the design model's default set")
+    p.add_argument("--lqi-q-int", type=float, default=None, metavar="W",
+                   help="LQI integrator weight in Q_z, > 0 (default: the design rule's, 1 "
+                        "on normalised coordinates)")
+    p.add_argument("--lqi-r", type=float, default=None, metavar="W",
+                   help="LQI R_z, > 0 (default: the design rule's, 1 on normalised "
+                        "coordinates; larger: a gentler duty)")
     p.add_argument("--engine", choices=ENGINES, default="fast",
                    help="fast: fused compiled loop (default); reference: Python loop")
     p.add_argument("--json", action="store_true", help="print one JSON object")
@@ -140,8 +146,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 #: Options a spec file replaces (its axes and base say the same).
 _SPEC_REPLACES = ("model", "design_model", "plant", "cycle", "estimator", "controller",
-                  "noise", "seed", "rate_hz", "vehicle", "design", "models", "cycles",
-                  "estimators", "seeds")
+                  "noise", "seed", "rate_hz", "vehicle", "design", "lqi_q_int", "lqi_r",
+                  "models", "cycles", "estimators", "seeds")
 
 
 def _flat_items(report: dict, prefix: str = ""):
@@ -195,7 +201,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         sc = Scenario(model=design, cycle=args.cycle, plant=args.plant,
                       estimator=args.estimator, controller=args.controller, noise=args.noise,
                       seed=args.seed, rate_hz=args.rate_hz, vehicle=vehicle,
-                      design=args.design)
+                      design=args.design, lqi_q_int=args.lqi_q_int, lqi_r=args.lqi_r)
         if sc.vehicle is not None:
             vehicle_params(sc)  # a bad vehicle file is named before anything is built
         progress = None if args.quiet else Progress(label=sc.label())
@@ -265,7 +271,8 @@ def _sweep(parser: argparse.ArgumentParser, args) -> int:
             base = Scenario(model=models[0], cycle=cycles[0], estimator=estimators[0],
                             controller=args.controller, noise=args.noise, seed=seeds[0],
                             rate_hz=args.rate_hz, plant=args.plant,
-                            vehicle=None if named else args.vehicle, design=args.design)
+                            vehicle=None if named else args.vehicle, design=args.design,
+                            lqi_q_int=args.lqi_q_int, lqi_r=args.lqi_r)
             plan = cli_sweep(base, models, cycles, estimators, seeds)
             if named:
                 # a family's member follows each run's plant chemistry

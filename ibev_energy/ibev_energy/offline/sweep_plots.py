@@ -31,7 +31,8 @@ METRICS: Tuple[Tuple[str, str], ...] = (
 )
 #: Scenario fields that make a figure when the runs hold two values or more.
 AXIS_FIELDS: Tuple[str, ...] = ("model", "plant", "cycle", "estimator", "controller", "noise",
-                                "rate_hz", "r_ww", "r_vv", "grade_frac", "vehicle", "design")
+                                "rate_hz", "r_ww", "r_vv", "grade_frac", "vehicle", "design",
+                                "lqi_q_int", "lqi_r")
 #: Most values of the parameter the points are coloured by (more: one colour).
 MAX_GROUPS = 8
 RUNS_FILE = "runs.jsonl"

@@ -56,8 +56,9 @@ GRID_KEYS = ("min", "max", "num")
 RANGE_KEYS = ("min", "max")
 #: Scenario fields a spec may set, and which of them take a numeric grid.
 SCENARIO_KEYS = ("model", "plant", "cycle", "estimator", "controller", "noise", "seed",
-                 "rate_hz", "r_ww", "r_vv", "grade_frac", "vehicle", "design")
-NUMERIC_KEYS = ("rate_hz", "r_ww", "r_vv", "grade_frac")
+                 "rate_hz", "r_ww", "r_vv", "grade_frac", "vehicle", "design", "lqi_q_int",
+                 "lqi_r")
+NUMERIC_KEYS = ("rate_hz", "r_ww", "r_vv", "grade_frac", "lqi_q_int", "lqi_r")
 #: Largest sweep a spec may describe (a typo in a grid should not plan a billion runs).
 MAX_RUNS = 1_000_000
 
