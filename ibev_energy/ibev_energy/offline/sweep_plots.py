@@ -35,6 +35,8 @@ AXIS_FIELDS: Tuple[str, ...] = ("model", "plant", "cycle", "estimator", "control
                                 "lqi_q_int", "lqi_r")
 #: Most values of the parameter the points are coloured by (more: one colour).
 MAX_GROUPS = 8
+#: A numeric parameter whose positive values span this factor or more gets a log axis.
+LOG_SPAN = 20.0
 RUNS_FILE = "runs.jsonl"
 PLOTS_DIR = "plots"
 
@@ -149,6 +151,10 @@ def plot_parameter(runs: Sequence[Dict[str, Any]], name: str, path) -> Path:
     # categories by first appearance over all runs, so every group shares the ticks
     _, labels = _positions([run["axes"].get(name) for run in runs
                             if run["axes"].get(name) is not None])
+    values = [float(run["axes"][name]) for run in runs if labels is None
+              and _number(run["axes"].get(name)) is not None]
+    # weights and the like span decades: a log axis when all > 0 over LOG_SPAN or more
+    log_x = bool(values) and min(values) > 0.0 and max(values) >= LOG_SPAN * min(values)
     left_total = 0
     for ax, (metric, label) in zip(axes.flat, METRICS):
         left_total = max(left_total, series(runs, name, metric)[2])
@@ -179,6 +185,8 @@ def plot_parameter(runs: Sequence[Dict[str, Any]], name: str, path) -> Path:
         if labels is not None:
             ax.set_xticks(range(len(labels)))
             ax.set_xticklabels(labels, rotation=30, ha="right", fontsize=8)
+        elif log_x:
+            ax.set_xscale("log")
         ax.set_ylabel(label)
         ax.set_xlabel(name)
         ax.grid(alpha=0.3)
