@@ -251,10 +251,13 @@ class TimeVaryingKalman(Estimator):
                 raise ValueError(f"p0_diag: {p0.tolist()}, accepted {n} entries >= 0")
         kf.P = np.diag(p0)
         self.kf = kf
+        self._p_start = kf.P.copy()
 
     def reset(self, x0: Optional[Sequence[float]] = None) -> None:
+        """Back to ``x0`` (default: the construction's) and the initial covariance."""
         super().reset(x0)
         self.kf.x = self.x.reshape(-1, 1).copy()
+        self.kf.P = self._p_start.copy()
 
     def predict(self, u: float, dt_s: Optional[float] = None) -> None:
         dt = self.dt_s if dt_s is None else dt_s

@@ -127,6 +127,27 @@ def test_time_varying_gain_converges_to_stationary():
     np.testing.assert_allclose(tv.gain[:3], st.gain[:3], rtol=1e-3, atol=1e-9)
 
 
+@pytest.mark.parametrize("kind", ["kalman", "kalman_tv", "luenberger4", "luenberger5"])
+def test_reset_starts_the_filter_again_as_built(kind):
+    """After steps, ``reset()`` gives the estimator it was when built: the same estimates
+    over the same inputs (the time-varying filter's covariance included)."""
+    lin = affine_model()
+    fresh = make_estimator(kind, lin, 0.01)
+    used = make_estimator(kind, lin, 0.01)
+    y = (lambda k: 0.1 * k)
+    for k in range(50):
+        used.predict(0.3, 0.01)
+        used.update(y(k))
+    if kind == "kalman_tv":  # stepping moved the covariance: what reset must undo
+        assert not np.array_equal(used.kf.P, fresh.kf.P)
+    used.reset()
+    for k in range(20):
+        for est in (fresh, used):
+            est.predict(0.2, 0.01)
+            est.update(y(k))
+        assert np.array_equal(used.x, fresh.x), (kind, k)
+
+
 def test_none_is_a_passthrough_and_kinds_are_validated():
     lin = affine_model()
     est = make_estimator("none", lin, 0.01)
