@@ -181,7 +181,8 @@ class Estimator(ABC):
 
         A realtime node learns ``x0`` from the plant's first sample; the design (a Riccati
         solve, 10-200 ms) is done before the run instead. Call it on an estimator that has
-        not been stepped: the copy keeps what stepping changes (a time-varying covariance).
+        been stepped or not: the copy is reset (the initial covariance of a time-varying
+        filter included).
         """
         x0 = np.asarray(x0, dtype=float).reshape(-1)
         if x0.shape != self.x0.shape:
@@ -221,6 +222,10 @@ class OutputInjectionEstimator(Estimator):
     P_prior: np.ndarray
     P_post: np.ndarray
     _post: bool = False
+
+    def reset(self, x0: Optional[Sequence[float]] = None) -> None:
+        super().reset(x0)
+        self._post = False  # as built: the variances are the prior's until an update
 
     def predict(self, u: float, dt_s: Optional[float] = None) -> None:
         Ad, Bd, cd = self.discrete(self.dt_s if dt_s is None else dt_s)

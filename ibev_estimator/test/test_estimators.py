@@ -146,6 +146,11 @@ def test_reset_starts_the_filter_again_as_built(kind):
             est.predict(0.2, 0.01)
             est.update(y(k))
         assert np.array_equal(used.x, fresh.x), (kind, k)
+        # NaN where an observer has no covariance: equal as NaN
+        np.testing.assert_array_equal(used.variances, fresh.variances, err_msg=f"{kind} {k}")
+    used.reset()
+    fresh.reset()
+    np.testing.assert_array_equal(used.variances, fresh.variances)  # before any update
 
 
 def test_none_is_a_passthrough_and_kinds_are_validated():
