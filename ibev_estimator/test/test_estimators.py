@@ -148,9 +148,8 @@ def test_reset_starts_the_filter_again_as_built(kind):
         assert np.array_equal(used.x, fresh.x), (kind, k)
         # NaN where an observer has no covariance: equal as NaN
         np.testing.assert_array_equal(used.variances, fresh.variances, err_msg=f"{kind} {k}")
-    used.reset()
-    fresh.reset()
-    np.testing.assert_array_equal(used.variances, fresh.variances)  # before any update
+    used.reset()  # right after an update: its variances are again those of a new filter
+    np.testing.assert_array_equal(used.variances, make_estimator(kind, lin, 0.01).variances)
 
 
 def test_none_is_a_passthrough_and_kinds_are_validated():
