@@ -166,3 +166,24 @@ def test_controller_weights_are_axes_of_a_spec(tmp_path):
     assert [(sc.lqi_r, sc.lqi_q_int) for sc in sw.scenarios] == [
         (0.5, 1.0), (0.5, 4.0), (2.0, 1.0), (2.0, 4.0)]
     assert sw.param_names == ()  # scenario fields, not vehicle parameters
+
+
+def test_a_sweeps_cached_keys_are_the_reference_keys_and_its_memo_stays_bounded():
+    """run_key with a sweep's cache builds the canonical JSON from memoised vehicle parts:
+    the same key as without it, for nominal, overridden, nominal-design and weighted runs;
+    and the memo holds at most PLAIN_MEMO_MAX sets however many vehicles pass."""
+    from ibev_energy.offline import scenario as scm
+    code = code_identity()
+    runs = [Scenario(model=m, cycle="nedc", seed=s) for m in ("IMK-1", "SMK-2", "IMK-2")
+            for s in range(3)]
+    runs += [Scenario(overrides={"vehicle.m_v_kg": 600.0 + i}, design=d,
+                      lqi_r=None if i % 2 else 2.0)
+             for i in range(scm.PLAIN_MEMO_MAX + 10) for d in ("redesign", "nominal")]
+    cache = {}
+    assert [run_key(sc, "fast", code, cache) for sc in runs] == \
+        [run_key(sc, "fast", code) for sc in runs]
+    assert len(cache["plain_params"]) == scm.PLAIN_MEMO_MAX  # 150+ distinct sets passed
+    assert len(cache["plain_json"]) <= scm.PLAIN_MEMO_MAX
+    # a nominal set stays shared: the same object for every run that uses it
+    nominal = scm.vehicle_params(Scenario())[0]
+    assert scm.plain_params(nominal, cache) is scm.plain_params(nominal, cache)

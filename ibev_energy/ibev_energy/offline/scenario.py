@@ -34,6 +34,7 @@ quadrature states over [0, t_n]; ``soc_start`` from m_0, ``soc_end`` at t_n.
 
 from __future__ import annotations
 
+import collections
 import functools
 import hashlib
 import math
@@ -289,16 +290,58 @@ def _cycle_file_sha256(cycle: str, cache: Optional[dict]) -> Optional[str]:
     return digest
 
 
+#: Parameter sets whose plain form (and canonical JSON) one ``cache`` keeps, the most
+#: recently used: the shared nominal sets stay, a sweep's one-off vehicles (about 28 kB
+#: each) pass through, so the memo does not grow with the sweep.
+PLAIN_MEMO_MAX = 64
+
+
+def _memo(cache: dict, name: str) -> "collections.OrderedDict":
+    memo = cache.get(name)
+    if memo is None:
+        memo = cache[name] = collections.OrderedDict()
+    return memo
+
+
+def _memo_get(memo, obj):
+    hit = memo.get(id(obj))
+    if hit is not None and hit[0] is obj:  # the id of a live object: not a reused one
+        memo.move_to_end(id(obj))
+        return hit[1]
+    return None
+
+
+def _memo_put(memo, obj, value) -> None:
+    memo[id(obj)] = (obj, value)
+    if len(memo) > PLAIN_MEMO_MAX:
+        memo.popitem(last=False)
+
+
 def plain_params(params, cache: Optional[dict] = None) -> Any:
-    """``params`` as plain JSON values (memoised by identity in ``cache``: nominal runs
-    share their sets)."""
+    """``params`` as plain JSON values (memoised by identity in ``cache``, at most
+    :data:`PLAIN_MEMO_MAX` sets: nominal runs share theirs)."""
     from ibev_msgs_py.jsonio import json_safe
     if cache is None:
         return json_safe(asdict(params))
-    hit = cache.get(id(params))
-    if hit is None or hit[0] is not params:
-        hit = cache[id(params)] = (params, json_safe(asdict(params)))
-    return hit[1]
+    memo = _memo(cache, "plain_params")
+    out = _memo_get(memo, params)
+    if out is None:
+        out = json_safe(asdict(params))
+        _memo_put(memo, params, out)
+    return out
+
+
+def plain_json(plain: Any, cache: Optional[dict] = None) -> str:
+    """``provenance.canonical_json`` of ``plain`` (a :func:`plain_params` result), memoised
+    by identity in ``cache`` like :func:`plain_params`."""
+    if cache is None:
+        return provenance.canonical_json(plain)
+    memo = _memo(cache, "plain_json")
+    text = _memo_get(memo, plain)
+    if text is None:
+        text = provenance.canonical_json(plain)
+        _memo_put(memo, plain, text)
+    return text
 
 
 def scenario_identity(scenario: Scenario, cache: Optional[dict] = None) -> Dict[str, Any]:

@@ -53,6 +53,7 @@ import dataclasses
 import fcntl
 import functools
 import hashlib
+import json
 import logging
 import math
 import os
@@ -66,7 +67,7 @@ from typing import Any, Dict, Iterator, List, Optional, Sequence, TextIO, Tuple
 from ibev_energy.metrics.drive_quality import SWEEP_COLUMNS, sweep_columns
 from ibev_energy.offline.runner import (ENGINES, REPORT_KEYS, Scenario, run_scenario, scenario_dict,
                                         scenario_fields, vehicle_params)
-from ibev_energy.offline.scenario import plain_params, scenario_identity
+from ibev_energy.offline.scenario import plain_json, plain_params, scenario_identity
 from ibev_msgs_py import catalogue, jsonio, provenance
 from ibev_msgs_py.jsonio import json_safe  # noqa: F401 (re-exported)
 
@@ -115,6 +116,8 @@ LOCAL_CLUSTER_CONFIG = {
     "distributed.worker.memory.monitor-interval": "1s",
 }
 
+#: The parts of a run's identity that many runs share (serialised once per sweep).
+_VEHICLE_PARTS = ("vehicle_design", "vehicle_plant")
 #: The nested parts of a JSON line (not in CSV or Parquet, not in run_sweep's return).
 _NESTED = ("scenario", "vehicle_design", "vehicle_plant")
 _STR_COLUMNS = {"model", "design_model", "plant", "cycle", "estimator", "controller", "engine",
@@ -171,7 +174,16 @@ def run_key(scenario: Scenario, engine: str, code: Dict[str, Any],
     shared parameter sets and reading a cycle file again.
     """
     doc = dict(scenario_identity(scenario, cache), engine=engine, code=code)
-    return hashlib.sha256(provenance.canonical_json(doc).encode()).hexdigest()
+    if cache is None:
+        return hashlib.sha256(provenance.canonical_json(doc).encode()).hexdigest()
+    # the same text as canonical_json(doc), its largest parts (the two vehicles, shared
+    # by many runs) serialised once per cache: sorted keys, each value's canonical JSON
+    parts = []
+    for k in sorted(doc):
+        v = doc[k]
+        text = plain_json(v, cache) if k in _VEHICLE_PARTS else provenance.canonical_json(v)
+        parts.append(f"{json.dumps(k)}:{text}")
+    return hashlib.sha256(("{" + ",".join(parts) + "}").encode()).hexdigest()
 
 
 # ------------------------------------------------------------------------------------------
