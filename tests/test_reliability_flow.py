@@ -315,3 +315,56 @@ def test_monitor_history_depth_by_mode(tmp_path, mode, depth, expected):
     finally:
         rclpy.try_shutdown(context=ctx)
         lock.close()
+
+
+def test_the_monitor_offers_its_ack_only_once_the_awaited_writers_are_matched(tmp_path):
+    """A sample sent before a volatile reader has matched its writer is never delivered, so
+    in sim mode the monitor offers energy/ack (which the plant's start waits for) only once
+    each awaited topic has a matched writer; the planner awaits the run's loop topics."""
+    from ibev_energy.monitor import composed
+    from ibev_energy.monitor.monitor_node import EnergyMonitor, MonitorNodeParams
+    from geometry_msgs.msg import Vector3Stamped  # control/command's type
+    from rclpy.node import Node
+
+    run = composed.plan("IMK-1", "flat", "kalman_im", RATE_HZ, False, 0,
+                        tmp_path / "linear_model.json", tmp_path / "run",
+                        defaults=ROOT / "config" / "run_defaults.yaml")
+    awaited = run.params["energy_monitor"]["await_publishers"].split(",")
+    assert awaited == [t.name for t in C.loop_topics() if t.name != C.GRADE_REFERENCE]
+    rt = composed.plan("IMK-1", "flat", "kalman_im", RATE_HZ, False, 0,
+                       tmp_path / "linear_model2.json", tmp_path / "run2", time_mode="realtime",
+                       defaults=ROOT / "config" / "run_defaults.yaml")
+    assert rt.params["energy_monitor"]["await_publishers"] == ""  # realtime: no ack at all
+
+    ctx = rclpy.Context()
+    domain, lock = procs.hold_ros_domain()
+    rclpy.init(context=ctx, domain_id=domain)
+    try:
+        with pytest.raises(ValueError,
+                           match="await_publishers: plant/nope: not a recorded topic"):
+            EnergyMonitor(params=MonitorNodeParams(run_dir=str(tmp_path / "bad"),
+                                                   await_publishers="plant/nope"), context=ctx)
+        mon = EnergyMonitor(params=MonitorNodeParams(
+            run_dir=str(tmp_path / "mon"), await_publishers="control/command"), context=ctx)
+        other = Node("writer", context=ctx)
+        ex = make_executor(context=ctx)
+        ex.add_node(mon)
+        ex.add_node(other)
+
+        def spin_for(seconds):
+            t_end = time.monotonic() + seconds
+            while time.monotonic() < t_end:
+                ex.spin_once(timeout_sec=0.05)
+
+        spin_for(1.0)
+        assert mon.pub_ack is None  # no writer of control/command yet: no ack offered
+        other.create_publisher(Vector3Stamped, C.COMMAND, 10)
+        t_end = time.monotonic() + 30.0
+        while mon.pub_ack is None and time.monotonic() < t_end:
+            ex.spin_once(timeout_sec=0.05)
+        assert mon.pub_ack is not None
+        mon.destroy_node()
+        other.destroy_node()
+    finally:
+        rclpy.try_shutdown(context=ctx)
+        lock.close()

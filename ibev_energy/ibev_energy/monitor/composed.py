@@ -71,6 +71,20 @@ def subscribes(node: str, estimator: str, time_mode: str = "sim",
     raise ValueError(f"node: {node!r} is not accepted; accepted: {', '.join(NODE_ORDER)}")
 
 
+def _awaited(started: Sequence[str], time_mode: str, has_grade: bool) -> List[str]:
+    """Sim: the loop topics the started nodes publish, whose writers the energy monitor
+    matches before it offers ``energy/ack`` (and so before the plant starts)."""
+    if time_mode != "sim":
+        return []
+    out = []
+    for t in contract.loop_topics():
+        if t.name == contract.GRADE_REFERENCE and not has_grade:
+            continue
+        if t.publisher.split()[0] in started:
+            out.append(t.name)
+    return out
+
+
 def nodes_for(estimator: str, monitor: bool = True) -> List[str]:
     nodes = [n for n in NODE_ORDER if not (n == "estimator" and estimator == "none")]
     return [n for n in nodes if monitor or n != "energy_monitor"]
@@ -376,7 +390,9 @@ def plan(model: str, cycle: str, estimator: str, rate_hz: float, noise: bool, se
                                cycle=cycle, estimator=estimator, controller=sc.controller,
                                noise=bool(noise), seed=int(seed),
                                input_nodes=",".join(n for n in started
-                                                    if n != "energy_monitor")),
+                                                    if n != "energy_monitor"),
+                               await_publishers=",".join(_awaited(started, time_mode,
+                                                                  has_grade))),
     }
     if estimator != "none":
         params["estimator"] = dict(common, kind=estimator, linear_model_path=lin_path,

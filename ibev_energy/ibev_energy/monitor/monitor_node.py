@@ -128,6 +128,12 @@ class MonitorNodeParams:
                              "namespace) whose run/input_counts the end of a run awaits, "
                              "at most END_GRACE_S (composed plan sets them); empty: none",
                              read_only=True)
+    await_publishers: str = param("", "sim: comma-separated topics (relative) whose "
+                                  "publishers this node's subscriptions must have matched "
+                                  "before it offers energy/ack, which the plant's start "
+                                  "waits for: no sample of theirs goes out before this node "
+                                  "can take it (the planner sets the run's loop topics); "
+                                  "empty: no wait", read_only=True)
     queue_depth: int = param(0, "history depth of each recorded subscription; 0: the "
                              f"contract's {contract.LOOP_QOS.depth} in sim mode (flow control "
                              f"bounds the lag), {REALTIME_QUEUE_DEPTH} in realtime mode (a "
@@ -245,8 +251,15 @@ class EnergyMonitor(IbevNode):
         self._rejections = 0
         self.pub_indices = self.pub(DiagnosticArray, contract.ENERGY_INDICES)
         self._indices_topic = self.resolve_topic_name(contract.ENERGY_INDICES)
-        # flow control (sim): the newest plant/energy stamp taken and the last one acked
-        self.pub_ack = self.pub(Header, contract.ENERGY_ACK) if p.time_mode == "sim" else None
+        # flow control (sim): the newest plant/energy stamp taken and the last one acked;
+        # energy/ack is offered once the awaited publishers are matched (below)
+        self.pub_ack = None
+        awaited = [t.strip() for t in p.await_publishers.split(",") if t.strip()]
+        recorded = [n for n, _ in bagio.recorded_topics()]
+        bad = [t for t in awaited if t not in recorded]
+        if bad:
+            raise ValueError(f"await_publishers: {', '.join(bad)}: not a recorded topic; "
+                             f"accepted: {', '.join(recorded)}")
         self.acks_sent = 0
         self._ack_ns = -1
         self._acked_ns = -1
@@ -270,6 +283,16 @@ class EnergyMonitor(IbevNode):
         # first finalised step loads its kernels, the first message of a type the fast
         # decoder declines builds its rosbags decoder (13 ms for reference/end): now, not in
         # a callback, which in a composed realtime run would stall the loop
+        if p.time_mode == "sim" and not awaited:
+            self._offer_ack()
+        elif p.time_mode == "sim":
+            by_name = {sub.topic_name: sub for sub in self.subs}
+            checks = [(f"a publisher of {t}",
+                       lambda sub=by_name[self.resolve_topic_name(t)]:
+                       sub.get_publisher_count() >= 1) for t in awaited]
+            # a sample sent before this reader has matched its writer is never delivered
+            # (volatile): the plant starts only once energy/ack is offered, after the match
+            self.when_ready(checks, self._offer_ack, START_TIMEOUT_S)
         self.warm_up("report", lambda: warm_up(self.core))
         steady = Clock(clock_type=ClockType.STEADY_TIME)
         self.create_timer(p.publish_period_s, self.guard(self._publish_indices), clock=steady)
@@ -286,6 +309,10 @@ class EnergyMonitor(IbevNode):
         self.get_logger().info(f"recording {len(self.subs)} topics into {self.bag_path} "
                                f"(history depth {self.depth})")
 
+    def _offer_ack(self) -> None:
+        if self.pub_ack is None:
+            self.pub_ack = self.pub(Header, contract.ENERGY_ACK)
+
     # ------------------------------------------------------------------ input
     def _releasing(self, callback):
         """``plant/start``'s callback: record and feed it, then open the gate once the
@@ -300,7 +327,7 @@ class EnergyMonitor(IbevNode):
         core, rec, fast = self.core, self.recorder, self.fast
         check_end = name in (contract.COMMAND, contract.PLANT_ENERGY, contract.PROFILE_END,
                              contract.INPUT_COUNTS)
-        ack = name == contract.PLANT_ENERGY and self.pub_ack is not None
+        ack = name == contract.PLANT_ENERGY and self.params.time_mode == "sim"
 
         def on_raw(raw: bytes) -> None:
             if self._closed:
