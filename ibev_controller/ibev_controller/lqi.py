@@ -523,17 +523,8 @@ def design_lqi(lin: Any, q_diag: Optional[Sequence[float]] = None, r: Optional[f
     red = _reduce(dm)
     basis = red.T[:, red.kept]
     kept_labels = tuple(red.labels[j] for j in red.kept)
-    rule, q, r, notes, scale_info = _weights(dm, basis, kept_labels, q_diag, r, weights)
-    if q_int is not None:
-        if not (float(q_int) > 0.0 and np.isfinite(float(q_int))):
-            raise ValueError(f"q_int: {q_int}, accepted a finite weight > 0")
-        # the integrator's scale is the same in every rule's coordinates: set it after
-        _, s_int, _ = nominal_scales(dm.state_names, dm.x_op, dm.C, dm.output_kind) \
-            if rule in ("normalised", "paper_normalised") else (None, 1.0, None)
-        q = q.copy()
-        q[-1] = float(q_int) / s_int ** 2
-        notes.append(f"q_int = {float(q_int):g} given (the integrator's weight, "
-                     f"{'normalised' if s_int != 1.0 else 'model units'})")
+    rule, q, r, notes, scale_info = _weights(dm, basis, kept_labels, q_diag, r, weights,
+                                             q_int)
     A_z, B_z = red.augmented(red.kept)
     try:
         K_z = _solve_lqr(A_z, B_z, np.diag(q), r)
@@ -637,21 +628,29 @@ def _reduce(dm: LinearModel) -> _Reduction:
                              f"system at s = {[round(z.real, 9) for z in bad]}; zero gain"))
 
 
+def default_weight_rule(lin: Any, model: Optional[str] = None) -> str:
+    """The rule :func:`design_lqi` takes for ``lin`` when given no weights: ``paper_raw``
+    for printed matrices or a model without an operating point, else ``normalised``."""
+    dm = LinearModel.coerce(lin, model=model)
+    if dm.source == "paper" or not np.any(dm.x_op != 0.0):
+        return "paper_raw"      # printed / hand-made models: no nominal magnitudes
+    return "normalised"
+
+
 def _weights(dm: LinearModel, basis: np.ndarray, kept_labels: Sequence[str],
              q_diag: Optional[Sequence[float]], r: Optional[float],
-             weights: Optional[str]) -> Tuple[str, np.ndarray, float, List[str], List[str]]:
+             weights: Optional[str], q_int: Optional[float] = None
+             ) -> Tuple[str, np.ndarray, float, List[str], List[str]]:
     """The weight rule of :func:`design_lqi` applied: ``(rule, Q_z diagonal over the kept
-    coordinates + integrator, R_z, notes, scale notes)``."""
+    coordinates + integrator, R_z, notes, scale notes)``; ``q_int`` replaces the rule's
+    integrator weight (in the rule's coordinates)."""
     n, m = dm.n_states, len(kept_labels)
     notes: List[str] = []
+    if q_int is not None and not (float(q_int) > 0.0 and np.isfinite(float(q_int))):
+        raise ValueError(f"q_int: {q_int}, accepted a finite weight > 0")
     rule = weights
     if rule is None:
-        if q_diag is not None or r is not None:
-            rule = "raw"
-        elif dm.source == "paper" or not np.any(dm.x_op != 0.0):
-            rule = "paper_raw"      # printed / hand-made models: no nominal magnitudes
-        else:
-            rule = "normalised"
+        rule = "raw" if q_diag is not None or r is not None else default_weight_rule(dm)
     if rule not in WEIGHT_RULES:
         raise ValueError(f"weights: {rule!r}, accepted {list(WEIGHT_RULES)}")
     scale_info: List[str] = []
@@ -666,6 +665,10 @@ def _weights(dm: LinearModel, basis: np.ndarray, kept_labels: Sequence[str],
             notes.append("q_diag given by the caller (model units)")
         if r is None:
             r = r_def
+        if q_int is not None:
+            q = np.asarray(q, dtype=float).copy()
+            q[-1] = float(q_int)
+            notes.append(f"q_int = {float(q_int):g} given (model units)")
         notes.append(f"weights rule {rule!r}: Q_z, R_z applied to the model's own (SI) "
                      f"coordinates")
     else:
@@ -693,6 +696,10 @@ def _weights(dm: LinearModel, basis: np.ndarray, kept_labels: Sequence[str],
         if r is not None:
             r_norm = float(r)
             wnote += f"; R_z = {r_norm} given (normalised: duty scale 1)"
+        if q_int is not None:
+            q_norm = np.array(q_norm, dtype=float)
+            q_norm[n] = float(q_int)
+            wnote += f"; q_int = {float(q_int):g} given (normalised)"
         q_phys = np.concatenate([q_norm[:n] / scales ** 2, [q_norm[n] / s_int ** 2]])
         q = _q_over_kept(q_phys, basis, n, m, kept_labels)
         r = float(r_norm)       # the duty's scale is 1: R_z is the same in SI

@@ -279,13 +279,7 @@ class EnergyMonitor(IbevNode):
                             else gate.wrap(callback))
             self.subs.append(self.create_subscription(_msg_class(msgtype), name,
                                                       self.guard(callback), qos, raw=True))
-        # the first report imports the report's key order and its metrics (0.4-1.5 s), the
-        # first finalised step loads its kernels, the first message of a type the fast
-        # decoder declines builds its rosbags decoder (13 ms for reference/end): now, not in
-        # a callback, which in a composed realtime run would stall the loop
-        if p.time_mode == "sim" and not awaited:
-            self._offer_ack()
-        elif p.time_mode == "sim":
+        if p.time_mode == "sim" and awaited:
             by_name = {sub.topic_name: sub for sub in self.subs}
             checks = [(f"a publisher of {t}",
                        lambda sub=by_name[self.resolve_topic_name(t)]:
@@ -293,6 +287,12 @@ class EnergyMonitor(IbevNode):
             # a sample sent before this reader has matched its writer is never delivered
             # (volatile): the plant starts only once energy/ack is offered, after the match
             self.when_ready(checks, self._offer_ack, START_TIMEOUT_S)
+        elif p.time_mode == "sim":
+            self._offer_ack()
+        # the first report imports the report's key order and its metrics (0.4-1.5 s), the
+        # first finalised step loads its kernels, the first message of a type the fast
+        # decoder declines builds its rosbags decoder (13 ms for reference/end): now, not in
+        # a callback, which in a composed realtime run would stall the loop
         self.warm_up("report", lambda: warm_up(self.core))
         steady = Clock(clock_type=ClockType.STEADY_TIME)
         self.create_timer(p.publish_period_s, self.guard(self._publish_indices), clock=steady)

@@ -411,12 +411,11 @@ def make_controller(kind: str, lin, params_plant, dt_s: float, design_model: str
     the drive clips the current, a second actuator limit besides the duty. A ROS controller
     node must build the same objects to reproduce this runner's energies.
     """
-    from ibev_controller.lqi import LqiController, design_lqi
+    from ibev_controller.lqi import LqiController, default_weight_rule, design_lqi
     catalogue.accepted("controller", kind, CONTROLLERS)
-    design = design_lqi(lin, dt_s=dt_s, model=design_model)
-    if q_int is not None or r is not None:  # the same rule, its weights moved
-        design = design_lqi(lin, dt_s=dt_s, model=design_model, weights=design.weights,
-                            r=r, q_int=q_int)
+    # given weights move the default rule's, they do not switch the rule to raw
+    rule = None if r is None else default_weight_rule(lin, design_model)
+    design = design_lqi(lin, dt_s=dt_s, model=design_model, weights=rule, r=r, q_int=q_int)
     mp = params_plant.motor
     # drive side only: below -i_regen_max_a the plant's friction brake supplies the missing
     # braking, so the regen limit is no actuator limit (freezing the integrator there kept

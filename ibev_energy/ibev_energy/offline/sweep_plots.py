@@ -20,7 +20,7 @@ import math
 import re
 import sys
 from pathlib import Path
-from typing import Any, Dict, Iterable, Iterator, List, Optional, Sequence, Tuple
+from typing import Any, Dict, Iterable, List, Optional, Sequence, Tuple
 
 #: What each figure shows: (row column, axis label with units).
 METRICS: Tuple[Tuple[str, str], ...] = (
@@ -69,7 +69,7 @@ def read_runs(out_dir) -> List[Dict[str, Any]]:
 def swept(runs: Sequence[Dict[str, Any]]) -> List[str]:
     """The parameters the runs hold two values or more of: scenario fields in
     :data:`AXIS_FIELDS` order, then the vehicle overrides in the order first met."""
-    names: List[str] = [k for k in AXIS_FIELDS]
+    names: List[str] = list(AXIS_FIELDS)
     for run in runs:
         for k in run["axes"]:
             if k not in names:
@@ -151,8 +151,8 @@ def plot_parameter(runs: Sequence[Dict[str, Any]], name: str, path) -> Path:
     # categories by first appearance over all runs, so every group shares the ticks
     _, labels = _positions([run["axes"].get(name) for run in runs
                             if run["axes"].get(name) is not None])
-    values = [float(run["axes"][name]) for run in runs if labels is None
-              and _number(run["axes"].get(name)) is not None]
+    values = [] if labels is not None else \
+        [float(run["axes"][name]) for run in runs if _number(run["axes"].get(name)) is not None]
     # weights and the like span decades: a log axis when all > 0 over LOG_SPAN or more
     log_x = bool(values) and min(values) > 0.0 and max(values) >= LOG_SPAN * min(values)
     left_total = 0
@@ -215,10 +215,6 @@ def write_plots(out_dir, names: Optional[Iterable[str]] = None,
     return [plot_parameter(runs, name, folder / _filename(name)) for name in todo]
 
 
-def _iter_names(text: Optional[str]) -> Optional[Iterator[str]]:
-    return None if text is None else (s.strip() for s in text.split(",") if s.strip())
-
-
 def main(argv: Optional[Sequence[str]] = None) -> int:
     ap = argparse.ArgumentParser(
         prog="ibev-sweep-plots",
@@ -230,7 +226,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     args = ap.parse_args(argv)
     try:
         runs = read_runs(args.out)
-        names = list(_iter_names(args.params) or swept(runs))
+        names = swept(runs) if args.params is None else \
+            [n.strip() for n in args.params.split(",") if n.strip()]
         known = set(AXIS_FIELDS) | {k for run in runs for k in run["axes"]}
         bad = [n for n in names if n not in known]
         if bad:
