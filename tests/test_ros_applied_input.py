@@ -263,6 +263,25 @@ def test_realtime_controller_bounded_wait_for_the_motor_sample(ros_nodes, spin_u
     ex.shutdown()
 
 
+@pytest.mark.ros
+def test_realtime_references_ahead_of_their_step_do_not_end_the_wait(ros_nodes, spin_until):
+    """The realtime profile publishes each reference half a period before its step: a
+    reference of a later stamp is no sign that a later step has begun, so the step still
+    waits for its own motor sample (a state or motor sample of a later stamp would end it)."""
+    ctl, law, step, ex = controller_rig(ros_nodes, spin_until, "realtime")
+    step("motor", 0, 0.9, 100.0)
+    step("state", 0, 1.0)
+    step("ref", 0, 5.0)
+    step("ref", 1, 6.0)
+    step("ref", 2, 7.0)  # two steps ahead
+    step("state", 1, 2.0)
+    assert len(law.calls) == 1  # waits for motor(1), no stand-in
+    step("motor", 1, 0.2, 100.0)
+    assert law.calls[1] == (2.0, 6.0, pytest.approx(0.2, rel=1e-15))
+    assert ctl.stand_ins == 0
+    ex.shutdown()
+
+
 # ------------------------------------------------------------------ planner and parameters
 @pytest.fixture
 def linear_model(imk1_linear_model):

@@ -119,11 +119,13 @@ TOPICS: Tuple[Topic, ...] = (
           "(labels carry units, e.g. E4_J); published after integrating step k",
           "per label", "t_{k+1}: end of the integrated interval"),
     Topic(SPEED_REFERENCE, "geometry_msgs/msg/TwistStamped", "profile",
-          "twist.linear.x = vehicle speed reference of step k", "m/s", "t_k it applies to"),
+          "twist.linear.x = vehicle speed reference of step k; sim: the answer to clock t_k, "
+          "realtime: published at t_k - dt/2 on the profile's clock (step 0 at the start)",
+          "m/s", "t_k it applies to"),
     Topic(GRADE_REFERENCE, "geometry_msgs/msg/Vector3Stamped", "profile (where a grade is set)",
           "x = road grade (rise/run)", "1", "t_k it applies to"),
     Topic(PROFILE_END, "std_msgs/msg/Header", "profile",
-          "stamp = time of the last step, frame_id = cycle name; sim: latched once at start-up, realtime: after the last reference",
+          "stamp = time of the last step, frame_id = cycle name; sim: latched once at start-up, realtime: with the last reference",
           "ns", "last t_k", qos=LATCHED_QOS, in_loop=False),
     Topic(ESTIMATE, "sensor_msgs/msg/JointState", "estimator",
           "labelled vector: name = design-model state labels, position = estimate x_hat, "
