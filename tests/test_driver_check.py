@@ -48,7 +48,6 @@ class Driver:
     offset_topic: str = ""  # this topic stamped 8 ms after the others (2/5 period)
     burst: bool = False  # every message received twice as fast as the rate
     extra: tuple = ()  # sim-only topics it also publishes
-    clock_offset_ns: int = 0  # the host's receive times shifted by this (its clock vs the driver's)
     start: str = "first"  # plant/start: "first" (the first sample's stamp), "none", "late"
                           # (after the first sample), "off_grid" (2/5 period off), "twice"
 
@@ -65,8 +64,7 @@ class Driver:
             v = 20.0 * (1.0 - math.exp(-k * DT_NS * 1e-9 / 1.5))
             i_m, v_m, v_b = 25.0, 36.0, 72.0 - 0.01 * k
             i_b = 1.1 * v_m * i_m / v_b  # the paper sign: > 0 discharging; 10 % losses
-            recv = T0_NS + k * (DT_NS // 2 if self.burst else DT_NS) + 1_000_000 \
-                + self.clock_offset_ns
+            recv = T0_NS + k * (DT_NS // 2 if self.burst else DT_NS) + 1_000_000
 
             def stamp(topic):
                 return t + (8_000_000 if topic == self.offset_topic else 0)
@@ -159,9 +157,6 @@ def test_good_driver_every_check_ok():
     assert checks[(contract.PROFILE_END, "subscribed")] == "ok"
     assert checks[(contract.PLANT_STATE, "present")] == "skip"  # optional, not published
     assert checks[(dc.START_TOPIC, "start")] == "ok" and checks[(dc.START_TOPIC, "qos")] == "ok"
-    assert checks[(contract.JOINT_STATES, "clock")] == "ok"
-    assert "receive time - stamp 0.031 ms to 2 ms over 100 samples" in detail(
-        rep, contract.JOINT_STATES, "clock")
     assert "the first plant/joint_states sample heard is step 0" in detail(
         rep, dc.START_TOPIC, "start")
     fig = rep["topics"][contract.JOINT_STATES]
@@ -210,15 +205,8 @@ COUNTER_EXAMPLES = [
      (contract.JOINT_STATES, "stamp_order"), "1 step(s) without a sample, first steps 20..20"),
     ("a topic on another grid", Driver(offset_topic=contract.MOTOR), {},
      (contract.MOTOR, "common_grid"), "not on the grid of plant/joint_states"),
-    ("received faster than the rate", Driver(burst=True), {},  # and so ahead of the clock
-     [(t, "rate") for t in dc.DRIVER_TOPICS] + [(contract.JOINT_STATES, "clock")],
-     "received at 100 Hz"),
-    ("the driver's clock ahead of the host's",
-     Driver(clock_offset_ns=-(DT_NS // 2 + 3_000_000)),
-     {}, (contract.JOINT_STATES, "clock"), "arrived more than half a period (10 ms) before"),
-    ("the driver's clock behind the host's",
-     Driver(clock_offset_ns=dc.CLOCK_BEHIND_MAX_STEPS * DT_NS + 5_000_000),
-     {}, (contract.JOINT_STATES, "clock"), "arrived more than 50 periods after"),
+    ("received faster than the rate", Driver(burst=True), {},
+     [(t, "rate") for t in dc.DRIVER_TOPICS], "received at 100 Hz"),
     ("no plant/start", Driver(start="none"), {dc.START_TOPIC: []},
      (dc.START_TOPIC, "start"), "realtime nodes hold every sample until it comes"),
     ("plant/start after the first sample", Driver(start="late"), {},
@@ -319,15 +307,13 @@ def test_rate_is_judged_on_the_publish_times_where_known():
         return chk
 
     rep = feed(checker(), lambda stamp: stamp + 500_000)  # sent on the sample's clock
-    # (receive times that run ahead of the stamps are the host's clock, not a burst: clock)
-    assert failures(rep) == [(contract.JOINT_STATES, "clock")]
+    assert failures(rep) == []
     assert "received 100 Hz (not judged: the receiving side)" in detail(rep, contract.MOTOR,
                                                                        "rate")
     assert rep["topics"][contract.MOTOR]["rate_hz_published"] == pytest.approx(RATE_HZ, rel=0.01)
     # sent at twice the rate (a driver whose stamps say 50 Hz but which publishes at 100 Hz)
     rep = feed(checker(), lambda stamp: T0_NS + (stamp - T0_NS) // 2)
-    assert failures(rep) == [(t, "rate") for t in dc.DRIVER_TOPICS] + [
-        (contract.JOINT_STATES, "clock")]
+    assert failures(rep) == [(t, "rate") for t in dc.DRIVER_TOPICS]
     assert "published at 100" in detail(rep, contract.MOTOR, "rate")
 
 
@@ -454,10 +440,9 @@ def test_bag_checked_as_a_vehicle_fails_the_simulation_topics(tmp_path, capsys):
     assert cli.main(["--bag", str(path), "--time-mode", "realtime", "--json"]) == 1
     rep = json.loads(capsys.readouterr().out)
     fails = {(r["topic"], r["check"]) for r in rep["rows"] if r["status"] == "FAIL"}
-    # clock and plant/energy published; log times of a lock-step run are neither the rate
-    # nor the stamps' clock
+    # clock and plant/energy published; log times of a lock-step run are not the rate
     assert {(contract.CLOCK, "sim_only"), (contract.PLANT_ENERGY, "sim_only")} <= fails
-    assert {c for _, c in fails} <= {"sim_only", "rate", "clock"}
+    assert {c for _, c in fails} <= {"sim_only", "rate"}
 
 
 def test_usage_errors_exit_2(tmp_path, capsys):

@@ -96,76 +96,76 @@ class _Steps:
         return 0.0
 
 
-class StartAndListen(IbevNode):
-    """Publishes ``plant/start`` (t_0 ``lead_ns`` ahead, latched) once the profile's
-    reference publisher is matched, and records each reference with its arrival time on
-    the node's clock."""
+class SampleDriver(IbevNode):
+    """A driver whose clock is an hour behind the host's: publishes ``plant/start`` once the
+    profile is ready, then the ``plant/vehicle_speed`` sample of step k only after the
+    reference of step k came (and that sample twice at ``repeat``), and records, for each
+    reference, how many samples had been sent when it arrived."""
 
-    def __init__(self, lead_ns, **kw):
-        super().__init__("test_start", **kw)
-        self.lead_ns = lead_ns
+    def __init__(self, dt_ns, repeat, **kw):
+        super().__init__("test_driver", **kw)
+        self.dt_ns, self.repeat = dt_ns, repeat
         self.t0_ns = None
-        self.refs = []  # (stamp, speed, arrival ns)
+        self.sent = 0
+        self.refs = []  # (stamp, speed, samples sent before it arrived)
         self.end = None
         self.pub_start = self.pub(Header, contract.PLANT_START)
+        self.pub_speed = self.pub(TwistStamped, contract.VEHICLE_SPEED)
         sub_ref = self.sub(TwistStamped, contract.SPEED_REFERENCE, self._on_ref)
         sub_end = self.sub(Header, contract.PROFILE_END, self._on_end)
         self.when_ready([("reference publisher", matched_pubs(sub_ref, 1)),
-                         ("end publisher", matched_pubs(sub_end, 1))],
+                         ("end publisher", matched_pubs(sub_end, 1)),
+                         ("the profile's sample subscription", matched_subs(self.pub_speed, 1))],
                         self._start, timeout_s=300.0)
 
     def _start(self):
-        self.t0_ns = self.get_clock().now().nanoseconds + self.lead_ns
+        self.t0_ns = self.get_clock().now().nanoseconds - 3600 * 10**9
         self.pub_start.publish(convert.start_to_msg(self.t0_ns))
 
     def _on_ref(self, msg):
         stamp, speed = convert.speed_from_msg(msg)
-        self.refs.append((stamp, speed, self.get_clock().now().nanoseconds))
+        self.refs.append((stamp, speed, self.sent))
+        k = (stamp - self.t0_ns) // self.dt_ns
+        for _ in range(2 if k == self.repeat else 1):  # a repeated sample: stale, answers nothing
+            self.pub_speed.publish(convert.speed_to_msg(stamp, 1.0))
+        self.sent += 1
 
     def _on_end(self, msg):
         self.end = convert.end_from_msg(msg)
         self.finish()
 
 
-def test_due_step_is_half_a_period_ahead_of_each_stamp():
-    from ibev_profiles.node import due_step
-    t0, dt = 10_000_000_000, 10_000_000
-    assert due_step(t0 - 20_000_000, t0, dt) == 0  # before t_0: step 0 at once
-    assert due_step(t0 + dt // 2 - 1, t0, dt) == 0
-    assert due_step(t0 + dt // 2, t0, dt) == 1  # t_1 - dt/2
-    assert due_step(t0 + 7 * dt + dt // 2 - 1, t0, dt) == 7
-    assert due_step(t0 + 7 * dt + dt // 2, t0, dt) == 8
-
-
-def test_realtime_profile_publishes_each_reference_half_a_period_before_its_stamp(ros_domain):
-    """Realtime: no samples, only the start. Every step's reference comes once, in order,
-    stamped on t_0's grid, never before t_k - dt/2 (the profile's timer does not run early),
-    and most come before t_k; the last one comes with ``reference/end`` stamped t_{N-1}."""
+def test_realtime_profile_answers_the_speed_sample_of_step_k_with_the_reference_of_k_plus_1(
+        ros_domain):
+    """Realtime: the reference of step 0 at the start, that of k+1 on the sample of step k,
+    never earlier, each once, stamped on the driver's grid (its clock an hour off the
+    host's), the last with ``reference/end``; a repeated sample is rejected."""
     from ibev_profiles.node import ProfileNode, ProfileParams
 
-    rate_hz, n = 20.0, 20  # dt 50 ms: a tick late by less than 25 ms is still ahead
+    rate_hz, n, repeat = 100.0, 30, 7
     dt_ns = contract.dt_ns_from_rate(rate_hz)
     ctx = rclpy.Context()
     rclpy.init(context=ctx, domain_id=ros_domain)
     try:
-        test = StartAndListen(lead_ns=2 * dt_ns, context=ctx)
+        drv = SampleDriver(dt_ns, repeat, context=ctx)
         profile = ProfileNode(reference=_Steps(n), cycle_name="steps",
-                              params=ProfileParams(rate_hz=rate_hz, time_mode="realtime"),
+                              params=ProfileParams(rate_hz=rate_hz, time_mode="realtime",
+                                                   expected_subscribers=1,
+                                                   expected_end_subscribers=1),
                               context=ctx)
         ex = make_executor("events", context=ctx)
-        for node in (test, profile):
+        for node in (drv, profile):
             ex.add_node(node)
-        assert spin_nodes([test, profile], ex, timeout_s=120.0)
-        assert test.failure is None and profile.failure is None
+        assert spin_nodes([drv, profile], ex, timeout_s=120.0)
+        assert drv.failure is None and profile.failure is None
+        assert profile.ignored == 1  # the repeated sample
         ex.shutdown()
-        for node in (test, profile):
+        for node in (drv, profile):
             node.destroy_node()
     finally:
         rclpy.try_shutdown(context=ctx)
-    t0 = test.t0_ns
-    assert [s for s, _, _ in test.refs] == [t0 + k * dt_ns for k in range(n)]
-    assert [v for _, v, _ in test.refs] == [0.5 * k for k in range(n)]
-    assert test.end == (t0 + (n - 1) * dt_ns, "steps")
-    ahead_ns = [t0 + k * dt_ns - got for k, (_, _, got) in enumerate(test.refs)][1:]
-    assert max(ahead_ns) <= dt_ns // 2, "a reference came before t_k - dt/2"
-    assert sorted(ahead_ns)[len(ahead_ns) // 2] > 0, "most references came after their stamp"
+    t0 = drv.t0_ns
+    assert [s for s, _, _ in drv.refs] == [t0 + k * dt_ns for k in range(n)]
+    assert [v for _, v, _ in drv.refs] == [0.5 * k for k in range(n)]
+    assert [sent for _, _, sent in drv.refs] == list(range(n))  # k+1 only after sample k
+    assert drv.end == (t0 + (n - 1) * dt_ns, "steps")

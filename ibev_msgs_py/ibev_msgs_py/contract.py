@@ -120,7 +120,7 @@ TOPICS: Tuple[Topic, ...] = (
           "per label", "t_{k+1}: end of the integrated interval"),
     Topic(SPEED_REFERENCE, "geometry_msgs/msg/TwistStamped", "profile",
           "twist.linear.x = vehicle speed reference of step k; sim: the answer to clock t_k, "
-          "realtime: published at t_k - dt/2 on the profile's clock (step 0 at the start)",
+          "realtime: the answer to plant/vehicle_speed of step k-1 (step 0: to plant/start)",
           "m/s", "t_k it applies to"),
     Topic(GRADE_REFERENCE, "geometry_msgs/msg/Vector3Stamped", "profile (where a grade is set)",
           "x = road grade (rise/run)", "1", "t_k it applies to"),

@@ -12,25 +12,25 @@ How the controller always gets the reference of step k
   which DDS delivers the two topics does not matter. A repeated or older clock is rejected (no
   step doubled); the plant publishes every step's clock on a reliable, deep queue and does not
   advance before the command of step k, which needs this reference (no step skipped).
-* ``realtime`` mode: the reference is a schedule, not an answer. From ``t_0`` of
-  ``plant/start`` (the start protocol) the profile publishes the reference of step 0 at
-  once and that of step k >= 1 at ``t_k - dt/2`` on its own clock (:func:`due_step`),
-  stamped ``t_k = t_0 + k * dt_ns``: the controller holds it before the sample of step k
-  comes, and the profile reads no sample (it subscribes to ``plant/joint_states`` only
-  until the start, as the sign for the time master that it is ready), so a sample wakes
-  only the nodes that need it
-  (with processes, one process fewer woken inside each step: docs/ros_runtime.md). A
-  driver's clock must therefore agree with the profile's to within half a period (the
-  same host, or a synchronised one).
+* ``realtime`` mode: the reference of step 0 goes out at the start (``plant/start``, the
+  start protocol), and that of step k+1 when the ``plant/vehicle_speed`` sample of step k
+  comes, stamped ``t_{k+1} = t_0 + (k+1) * dt_ns``: the controller holds it before the
+  sample of step k+1 comes. The simulated plant publishes ``plant/vehicle_speed`` once it
+  has taken the step's command, so the profile never wakes between a sample and the
+  command that answers it (with processes it woke on ``plant/joint_states`` in that
+  window, one more process on two cores: docs/ros_runtime.md); a driver may publish its
+  samples in any order. Until the start the profile also subscribes to
+  ``plant/joint_states``, unread: a time master counts its subscribers before it starts. One step ahead of the time master's samples and never more, the
+  profile keeps to the driver's grid whatever its clock.
 
 End of the cycle (``reference/end``, latched): in ``sim`` mode it is published once at start
 with stamp ``t_{N-1}`` (the last step), so the plant knows before step 0 where to stop and
 never publishes a step past the end; the profile node finishes after answering step N-1.
 In ``realtime`` mode it is published with the last reference, stamped ``t_{N-1}``.
 
-Input validation (:mod:`ibev_msgs_py.validate`): a clock (sim) with a bad stamp (off the
-step grid, e.g. a plant at another ``rate_hz``; stale; duplicated; out of order; ahead of
-the next step) is rejected, counted per topic and reason (one record on
+Input validation (:mod:`ibev_msgs_py.validate`): a clock or sample with a bad value or a
+bad stamp (off the step grid, e.g. a plant at another ``rate_hz``; stale; duplicated; out
+of order; in sim mode ahead of the next step) is rejected, counted per topic and reason (one record on
 ``run/input_counts`` at the end) and logged once per burst; it answers nothing.
 """
 
@@ -59,8 +59,8 @@ class ProfileParams:
                        read_only=True)
     rate_hz: float = param(100.0, "control rate (Hz); fixes dt_ns", lo=1.0, hi=10000.0,
                            read_only=True)
-    time_mode: str = param("sim", "sim: answer clock (lock-step); realtime: publish each "
-                           "step's reference half a period before its stamp (from plant/start)",
+    time_mode: str = param("sim", "sim: answer clock (lock-step); realtime: step 0 at the "
+                           "start, step k+1 on the plant/vehicle_speed sample of step k",
                            choices=TIME_MODES, read_only=True)
     grade_frac: float = param(math.nan, "constant road grade (rise/run); NaN = the cycle's own",
                               read_only=True)
@@ -84,12 +84,6 @@ class ProfileParams:
     @property
     def dt_ns(self) -> int:
         return contract.dt_ns_from_rate(self.rate_hz)
-
-
-def due_step(now_ns: int, t0_ns: int, dt_ns: int) -> int:
-    """Realtime: the newest step whose reference is due at ``now_ns``: step k is due
-    half a period before its stamp ``t0_ns + k * dt_ns`` (step 0 at once, so -1 never)."""
-    return max(0, (int(now_ns) - int(t0_ns) + int(dt_ns) // 2) // int(dt_ns))
 
 
 def make_reference(p: ProfileParams):
@@ -159,20 +153,21 @@ class ProfileNode(IbevNode):
                                f"{self.dt_ns} ns, {p.time_mode} mode")
 
     def _arm(self) -> None:
-        # sim: subscribe to the trigger only now (the plant waits for this subscription);
-        # realtime: the schedule starts once the subscribers and t_0 are both there
+        # subscribe to the trigger only now: the time master waits for this subscription
         self._armed = True
         if self.params.time_mode == "sim":
             self.sub_input(Clock, contract.CLOCK, self._on_clock,
                            rejected=lambda rej: self._rejected(contract.CLOCK, rej))
-        elif self.t0_ns is None:
-            # the time master starts once it sees this subscription (its subscriber count
-            # of plant/joint_states), so only after the profile is ready; the samples are
-            # not read, and the subscription goes at the start
+            return
+        self.sub_input(TwistStamped, contract.VEHICLE_SPEED, self._on_speed_sample,
+                       rejected=lambda rej: self._rejected(contract.VEHICLE_SPEED, rej))
+        if self.t0_ns is None:
+            # a time master counts the subscribers of plant/joint_states before it starts
+            # (the profile answered them once): this one is that sign of readiness, its
+            # samples not read, and it goes at the start
             self._ready_sub = self.sub_input(JointState, contract.JOINT_STATES,
                                              lambda _stamp, _vals: None)
-        else:
-            self._begin_schedule()
+        self._publish_upto(0)
 
     def _on_start_rt(self, t0_ns: int) -> None:
         if self.t0_ns is None:
@@ -180,35 +175,24 @@ class ProfileNode(IbevNode):
             if self._ready_sub is not None:
                 self.destroy_subscription(self._ready_sub)
                 self._ready_sub = None
-            self._begin_schedule()
+            self._publish_upto(0)  # before the held samples are handed on
 
-    def _begin_schedule(self) -> None:
-        """Realtime: the reference of step 0 now, then a timer on the node's clock whose
-        ticks fall half a period before each step's stamp (the first one arms it)."""
-        if not self._armed or self.t0_ns is None or self.last_k >= 0:
+    def _on_speed_sample(self, stamp: int, _vals: Dict[str, float]) -> None:
+        """Realtime: the sample of step j is in, so step j+1 comes next: its reference now
+        (and any left out before it, after a lost sample)."""
+        try:
+            j = self.inputs.step(contract.VEHICLE_SPEED, stamp, consumed_k=self.last_k - 1)
+        except Rejected as rej:
+            self._rejected(contract.VEHICLE_SPEED, rej)
             return
-        self._publish_due()
-        if self.done.done():
-            return
-        now = self.get_clock().now().nanoseconds
-        first_ns = self.t0_ns + (due_step(now, self.t0_ns, self.dt_ns) + 1) * self.dt_ns \
-            - self.dt_ns // 2
-        self._phase_timer = self.create_timer(max(first_ns - now, 1_000) * 1e-9,
-                                              self.guard(self._on_phase))
+        self._publish_upto(j + 1)
 
-    def _on_phase(self) -> None:
-        # rclpy has no one-shot timer: this one starts the periodic one in phase and goes
-        self.destroy_timer(self._phase_timer)
-        self.create_timer(self.dt_ns * 1e-9, self.guard(self._publish_due))
-        self._publish_due()
-
-    def _publish_due(self) -> None:
-        """Publish every reference due by now not yet out (more than one only after a
-        late tick); the last one goes with ``reference/end``."""
-        if self.done.done():
+    def _publish_upto(self, k_due: int) -> None:
+        """Realtime: publish the references up to step ``k_due`` not yet out, once armed
+        and started; the last one goes with ``reference/end``."""
+        if not self._armed or self.t0_ns is None or self.done.done():
             return
-        k_due = min(self.n_steps - 1,
-                    due_step(self.get_clock().now().nanoseconds, self.t0_ns, self.dt_ns))
+        k_due = min(int(k_due), self.n_steps - 1)
         while self.last_k < k_due:
             k = self.last_k + 1
             stamp = self.t0_ns + contract.stamp_ns(k, self.dt_ns)

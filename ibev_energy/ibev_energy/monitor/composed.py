@@ -56,7 +56,9 @@ def subscribes(node: str, estimator: str, time_mode: str = "sim",
     if node == "energy_monitor":
         return MONITOR_TOPICS
     if node == "profile":
-        return (contract.CLOCK,) if time_mode == "sim" else (contract.JOINT_STATES,)
+        if time_mode == "sim":
+            return (contract.CLOCK,)
+        return (contract.JOINT_STATES, contract.VEHICLE_SPEED)  # the first until the start
     if node == "plant":
         return (contract.COMMAND, contract.PROFILE_END)
     if node == "estimator":

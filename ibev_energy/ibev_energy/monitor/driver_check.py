@@ -37,11 +37,7 @@ side is :mod:`ibev_energy.monitor.driver_check_node`) or from a bag (``--bag DIR
                  (transient local), to ``reference/end``;
 ``start``        (realtime) ``plant/start`` came exactly once, and the first sample of
                  ``plant/joint_states`` lies at or after its stamp t_0, on the grid
-                 ``t_0 + k dt`` (the start protocol: every node takes its step 0 from it);
-``clock``        (realtime) the driver's stamps agree with this host's clock: most samples
-                 of ``plant/joint_states`` arrive no earlier than half a period before their
-                 stamp (the profile publishes each reference at ``t_k - dt/2`` on its own
-                 clock) and no later than :data:`CLOCK_BEHIND_MAX_STEPS` periods after it.
+                 ``t_0 + k dt`` (the start protocol: every node takes its step 0 from it).
 
 :class:`DriverCheck` is the core: feed it ``(topic, type, receive time, message or raw
 bytes)`` and the endpoints' QoS, then :meth:`DriverCheck.report`. It decodes every message
@@ -75,12 +71,8 @@ SIM_ONLY_TOPICS = (contract.CLOCK, contract.PLANT_ENERGY)
 SUBSCRIBED_TOPICS = (contract.COMMAND, contract.PROFILE_END)
 #: Published once, latched, before the first sample (the start protocol).
 START_TOPIC = contract.PLANT_START
-#: The topic whose grid every other one must share (the estimator's first sample of a step).
+#: The topic whose grid every other one must share (the profile answers it in realtime).
 GRID_TOPIC = contract.JOINT_STATES
-#: A sample arriving later than this many periods after its stamp (the driver's clock behind
-#: this host's) finds its reference waiting longer than half the controller's default
-#: ``max_pending_steps`` (100) buffer: assumed margin, half of it.
-CLOCK_BEHIND_MAX_STEPS = 50
 #: Joints ``plant/joint_states`` must hold (``validate.KNOWN_JOINTS`` lists the allowed ones).
 REQUIRED_JOINTS = ("motor", "wheel")
 
@@ -251,12 +243,6 @@ class _TopicStats:
     value_reasons: Dict[str, _Count] = field(default_factory=dict)
     implausible: Dict[str, _Count] = field(default_factory=dict)
     joints_missing: _Count = field(default_factory=_Count)
-    # receive time - stamp (ns) of the stamped samples (running: count, range, beyond bounds)
-    lag_n: int = 0
-    lag_min_ns: Optional[int] = None
-    lag_max_ns: Optional[int] = None
-    lag_ahead: int = 0  # arrived more than half a period before the stamp
-    lag_behind: int = 0  # arrived more than CLOCK_BEHIND_MAX_STEPS periods after it
 
 
 class DriverCheck:
@@ -365,18 +351,8 @@ class DriverCheck:
         stamp = validate.stamp_of(topic, msg)
         if stamp is not None:
             self._stamp(topic, st, stamp)
-            self._lag(st, int(recv_ns) - int(stamp))
         if values is not None:
             self._values(topic, st, stamp, values)
-
-    def _lag(self, st: _TopicStats, lag_ns: int) -> None:
-        st.lag_n += 1
-        st.lag_min_ns = lag_ns if st.lag_min_ns is None else min(st.lag_min_ns, lag_ns)
-        st.lag_max_ns = lag_ns if st.lag_max_ns is None else max(st.lag_max_ns, lag_ns)
-        if lag_ns < -(self.dt_ns // 2):
-            st.lag_ahead += 1
-        elif lag_ns > CLOCK_BEHIND_MAX_STEPS * self.dt_ns:
-            st.lag_behind += 1
 
     def _start(self, msgtype: str, msg: Any) -> None:
         self.start_types[msgtype] = self.start_types.get(msgtype, 0) + 1
@@ -486,7 +462,6 @@ class DriverCheck:
         for topic in DRIVER_TOPICS + OPTIONAL_TOPICS + SIM_ONLY_TOPICS:
             self._topic_rows(topic, row, figures, grid_origin)
         self._start_rows(row)
-        self._clock_row(row)
         if self.cfg.source == "listen":
             for topic in SUBSCRIBED_TOPICS:
                 self._subscribed_row(topic, row)
@@ -787,33 +762,6 @@ class DriverCheck:
                     row(t, "start", True, f"t_0 = {t0} ns; the first {GRID_TOPIC} sample "
                         f"heard is step {k}")
         self._qos_row(t, pubs, row)
-
-    def _clock_row(self, row) -> None:
-        """Realtime: receive time - stamp of ``plant/joint_states``. Most samples must lie
-        within [-dt/2, CLOCK_BEHIND_MAX_STEPS dt] (a median rule on running counts)."""
-        st = self._stats.get(GRID_TOPIC)
-        if self.cfg.time_mode != "realtime":
-            return
-        if st is None or not st.lag_n:
-            row(GRID_TOPIC, "clock", "skip", "no stamped sample to compare with this host's "
-                "clock")
-            return
-        span = (f"receive time - stamp {_ms(st.lag_min_ns)} to {_ms(st.lag_max_ns)} over "
-                f"{st.lag_n} samples")
-        if 2 * st.lag_ahead > st.lag_n:
-            row(GRID_TOPIC, "clock", False, f"{span}: {st.lag_ahead} arrived more than half a "
-                f"period ({_ms(self.dt_ns // 2)}) before their stamp, so the driver's clock "
-                "runs ahead of this host's and the profile's references (due at t_k - dt/2 "
-                "here) come after the samples: synchronise the clocks (PTP, NTP)")
-        elif 2 * st.lag_behind > st.lag_n:
-            row(GRID_TOPIC, "clock", False, f"{span}: {st.lag_behind} arrived more than "
-                f"{CLOCK_BEHIND_MAX_STEPS} periods after their stamp, so the driver's clock "
-                "runs behind this host's (or its samples are that late) and each reference "
-                "waits that long for its sample: synchronise the clocks (PTP, NTP)")
-        else:
-            row(GRID_TOPIC, "clock", True, f"{span}: the driver's clock agrees with this "
-                f"host's (most within -{_ms(self.dt_ns // 2)} .. "
-                f"{_ms(CLOCK_BEHIND_MAX_STEPS * self.dt_ns)})")
 
     def _qos_row(self, topic, endpoints, row) -> None:
         spec = contract.topic(topic).qos
