@@ -16,6 +16,26 @@ from ibev_msgs_py.ros import spin_nodes  # noqa: E402
 pytestmark = pytest.mark.ros
 
 
+def run_to_the_end(ros_domain, build, timeout_s):
+    """Spin the nodes ``build(context)`` returns, in one EventsExecutor, until each is done
+    (none failed); they are destroyed and returned."""
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx, domain_id=ros_domain)
+    try:
+        nodes = build(ctx)
+        ex = make_executor("events", context=ctx)
+        for node in nodes:
+            ex.add_node(node)
+        assert spin_nodes(nodes, ex, timeout_s=timeout_s)
+        assert [node.failure for node in nodes if node.failure] == []
+        ex.shutdown()
+        for node in nodes:
+            node.destroy_node()
+    finally:
+        rclpy.try_shutdown(context=ctx)
+    return nodes
+
+
 class LockstepClock(IbevNode):
     """Publishes clock k only after the reference of k-1 arrived; repeats some clocks."""
 
@@ -60,22 +80,10 @@ def test_profile_answers_each_step_exactly_once(cycle, rate_hz, ros_domain):
 
     dt_ns = contract.dt_ns_from_rate(rate_hz)
     ref = Reference(load_cycle(cycle), dt_ns * 1e-9)
-    ctx = rclpy.Context()
-    rclpy.init(context=ctx, domain_id=ros_domain)
-    try:
-        clock = LockstepClock(dt_ns, repeat_every=97, context=ctx)
-        profile = ProfileNode(params=ProfileParams(cycle=cycle, rate_hz=rate_hz), context=ctx)
-        ex = make_executor("events", context=ctx)
-        for n in (clock, profile):
-            ex.add_node(n)
-        assert spin_nodes([clock, profile], ex, timeout_s=600.0)
-        assert clock.failure is None and profile.failure is None
-        assert profile.ignored >= ref.n_steps // 97  # the duplicates were seen and dropped
-        ex.shutdown()
-        for n in (clock, profile):
-            n.destroy_node()
-    finally:
-        rclpy.try_shutdown(context=ctx)
+    clock, profile = run_to_the_end(ros_domain, lambda ctx: [
+        LockstepClock(dt_ns, repeat_every=97, context=ctx),
+        ProfileNode(params=ProfileParams(cycle=cycle, rate_hz=rate_hz), context=ctx)], 600.0)
+    assert profile.ignored >= ref.n_steps // 97  # the duplicates were seen and dropped
     n = ref.n_steps
     assert clock.end == ((n - 1) * dt_ns, cycle)
     stamps = [s for s, _ in clock.refs]
@@ -144,26 +152,13 @@ def test_realtime_profile_answers_the_speed_sample_of_step_k_with_the_reference_
 
     rate_hz, n, repeat = 100.0, 30, 7
     dt_ns = contract.dt_ns_from_rate(rate_hz)
-    ctx = rclpy.Context()
-    rclpy.init(context=ctx, domain_id=ros_domain)
-    try:
-        drv = SampleDriver(dt_ns, repeat, context=ctx)
-        profile = ProfileNode(reference=_Steps(n), cycle_name="steps",
-                              params=ProfileParams(rate_hz=rate_hz, time_mode="realtime",
-                                                   expected_subscribers=1,
-                                                   expected_end_subscribers=1),
-                              context=ctx)
-        ex = make_executor("events", context=ctx)
-        for node in (drv, profile):
-            ex.add_node(node)
-        assert spin_nodes([drv, profile], ex, timeout_s=120.0)
-        assert drv.failure is None and profile.failure is None
-        assert profile.ignored == 1  # the repeated sample
-        ex.shutdown()
-        for node in (drv, profile):
-            node.destroy_node()
-    finally:
-        rclpy.try_shutdown(context=ctx)
+    params = ProfileParams(rate_hz=rate_hz, time_mode="realtime", expected_subscribers=1,
+                           expected_end_subscribers=1)
+    drv, profile = run_to_the_end(ros_domain, lambda ctx: [
+        SampleDriver(dt_ns, repeat, context=ctx),
+        ProfileNode(reference=_Steps(n), cycle_name="steps", params=params, context=ctx)],
+        120.0)
+    assert profile.ignored == 1  # the repeated sample
     t0 = drv.t0_ns
     assert [s for s, _, _ in drv.refs] == [t0 + k * dt_ns for k in range(n)]
     assert [v for _, v, _ in drv.refs] == [0.5 * k for k in range(n)]
