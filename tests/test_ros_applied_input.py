@@ -265,9 +265,9 @@ def test_realtime_controller_bounded_wait_for_the_motor_sample(ros_nodes, spin_u
 
 @pytest.mark.ros
 def test_realtime_references_ahead_of_their_step_do_not_end_the_wait(ros_nodes, spin_until):
-    """The realtime profile publishes each reference half a period before its step: a
-    reference of a later stamp is no sign that a later step has begun, so the step still
-    waits for its own motor sample (a state or motor sample of a later stamp would end it)."""
+    """The realtime profile publishes each reference a step ahead: a reference of a later
+    stamp is no sign that a later step has begun, so the step still waits for its own
+    motor sample (a state or motor sample of a later stamp would end it)."""
     ctl, law, step, ex = controller_rig(ros_nodes, spin_until, "realtime")
     step("motor", 0, 0.9, 100.0)
     step("state", 0, 1.0)

@@ -1,5 +1,5 @@
 """Profile node: in lock-step with a test clock (sim), one reference per step for a whole
-cycle; in realtime, on its own schedule from the start."""
+cycle; in realtime, a step ahead of a driver's samples from the start."""
 
 import pytest
 

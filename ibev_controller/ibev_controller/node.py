@@ -380,9 +380,9 @@ class ControllerNode(IbevNode):
         self.refs[stamp] = vals["speed_mps"]
         self.inputs.bound(contract.SPEED_REFERENCE, self.refs, stamp,
                           self.params.max_pending_steps)
-        # realtime references come ahead of their step: one is no sign that a later step
-        # has begun (only a state or motor sample is), so it does not pass a stamp on
-        self._try(stamp if self.params.time_mode == "sim" or not self.applied else None)
+        # no stamp passed on: a reference comes ahead of its step (realtime), so it is no
+        # sign that a later step has begun; only a state or motor sample is
+        self._try()
 
     def input_summary(self):
         out = super().input_summary()

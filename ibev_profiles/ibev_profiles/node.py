@@ -19,9 +19,9 @@ How the controller always gets the reference of step k
   has taken the step's command, so the profile never wakes between a sample and the
   command that answers it (with processes it woke on ``plant/joint_states`` in that
   window, one more process on two cores: docs/ros_runtime.md); a driver may publish its
-  samples in any order. Until the start the profile also subscribes to
-  ``plant/joint_states``, unread: a time master counts its subscribers before it starts. One step ahead of the time master's samples and never more, the
-  profile keeps to the driver's grid whatever its clock.
+  samples in any order. One step ahead of the time master's samples and never more, the
+  profile keeps to the driver's grid whatever its clock. Until the start it also
+  subscribes to ``plant/joint_states``, unread: a time master counts its subscribers.
 
 End of the cycle (``reference/end``, latched): in ``sim`` mode it is published once at start
 with stamp ``t_{N-1}`` (the last step), so the plant knows before step 0 where to stop and
@@ -30,8 +30,9 @@ In ``realtime`` mode it is published with the last reference, stamped ``t_{N-1}`
 
 Input validation (:mod:`ibev_msgs_py.validate`): a clock or sample with a bad value or a
 bad stamp (off the step grid, e.g. a plant at another ``rate_hz``; stale; duplicated; out
-of order; in sim mode ahead of the next step) is rejected, counted per topic and reason (one record on
-``run/input_counts`` at the end) and logged once per burst; it answers nothing.
+of order; in sim mode ahead of the next step) is rejected, counted per topic and reason
+(one record on ``run/input_counts`` at the end) and logged once per burst; it answers
+nothing.
 """
 
 from __future__ import annotations
@@ -123,7 +124,6 @@ class ProfileNode(IbevNode):
             raise ValueError(f"cycle {self.cycle_name}: n_steps={self.n_steps}, need >= 1")
         self.dt_ns = p.dt_ns
         self.last_k = -1
-        self.t0_ns: Optional[int] = None
         self.ignored = 0  # inputs rejected (see self.inputs for topic and reason)
         # sim: steps from stamp 0; realtime: from t_0 of plant/start (the start protocol)
         self.make_input_guard(self.dt_ns, 0 if p.time_mode == "sim" else None,
@@ -161,7 +161,7 @@ class ProfileNode(IbevNode):
             return
         self.sub_input(TwistStamped, contract.VEHICLE_SPEED, self._on_speed_sample,
                        rejected=lambda rej: self._rejected(contract.VEHICLE_SPEED, rej))
-        if self.t0_ns is None:
+        if self.inputs.origin_ns is None:
             # a time master counts the subscribers of plant/joint_states before it starts
             # (the profile answered them once): this one is that sign of readiness, its
             # samples not read, and it goes at the start
@@ -169,13 +169,12 @@ class ProfileNode(IbevNode):
                                              lambda _stamp, _vals: None)
         self._publish_upto(0)
 
-    def _on_start_rt(self, t0_ns: int) -> None:
-        if self.t0_ns is None:
-            self.t0_ns = int(t0_ns)
-            if self._ready_sub is not None:
-                self.destroy_subscription(self._ready_sub)
-                self._ready_sub = None
-            self._publish_upto(0)  # before the held samples are handed on
+    def _on_start_rt(self, _t0_ns: int) -> None:
+        # the start protocol has set the origin (inputs.origin_ns) before this hook
+        if self._ready_sub is not None:
+            self.destroy_subscription(self._ready_sub)
+            self._ready_sub = None
+        self._publish_upto(0)  # before the held samples are handed on
 
     def _on_speed_sample(self, stamp: int, _vals: Dict[str, float]) -> None:
         """Realtime: the sample of step j is in, so step j+1 comes next: its reference now
@@ -190,12 +189,13 @@ class ProfileNode(IbevNode):
     def _publish_upto(self, k_due: int) -> None:
         """Realtime: publish the references up to step ``k_due`` not yet out, once armed
         and started; the last one goes with ``reference/end``."""
-        if not self._armed or self.t0_ns is None or self.done.done():
+        t0_ns = self.inputs.origin_ns  # t_0, from plant/start
+        if not self._armed or t0_ns is None or self.done.done():
             return
         k_due = min(int(k_due), self.n_steps - 1)
         while self.last_k < k_due:
             k = self.last_k + 1
-            stamp = self.t0_ns + contract.stamp_ns(k, self.dt_ns)
+            stamp = t0_ns + contract.stamp_ns(k, self.dt_ns)
             self._publish(k, stamp)
             if k == self.n_steps - 1:
                 self.pub_end.publish(convert.end_to_msg(stamp, self.cycle_name))
