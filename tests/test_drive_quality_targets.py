@@ -160,3 +160,38 @@ def test_motor_current_estimate_within_5_percent_of_the_limit(law, ok):
     _, tr, _, i_max = drive("IMK-1", "nedc", law)
     rms = math.sqrt(float(np.mean((tr["xhat_i_m_a"] - tr["i_m_a"]) ** 2)))
     assert bool(rms < 0.05 * i_max) is ok, rms
+
+
+@pytest.fixture(scope="module")
+def full_load_step(tmp_path_factory):
+    """A cycle no drive of this class follows: 0 to 30 km/h in 2.5 s, then held to 10 s
+    (the drive accelerates at its current limit to about 6.7 s)."""
+    path = tmp_path_factory.mktemp("cycles") / "step_30kmh.csv"
+    path.write_text("# 0-30 km/h in 2.5 s, held\ntime_s,speed_kmh\n0,0\n2.5,30\n10,30\n")
+    return str(path)
+
+
+def landing(tr, i_max):
+    """After the last step at the current limit: the lowest duty while the car is more than
+    0.05 km/h below the reference, the largest speed error from 1 s after it on, and the
+    largest overshoot (km/h)."""
+    dt = float(tr["t_s"][1] - tr["t_s"][0])
+    k0 = int(np.flatnonzero(tr["i_m_a"] >= LIMIT_FRAC * i_max)[-1])
+    v, r, u = (tr["speed_mps"][k0:] * 3.6, tr["ref_speed_mps"][k0:] * 3.6, tr["u_c"][k0:])
+    below = r - v > 0.05
+    k1 = int(round(1.0 / dt))
+    return (float(u[below].min()), float(np.max(np.abs(v[k1:] - r[k1:]))),
+            float(np.max(v - r)))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("model,law,ok", [("IMK-1", DEFAULT, True), ("IMK-3", DEFAULT, True),
+                                          ("IMK-1", PAPER, False)])
+def test_after_full_load_the_car_lands_on_the_reference(full_load_step, model, law, ok):
+    """No braking while below the reference, within 0.2 km/h of it 1 s after the drive
+    leaves its limit, no overshoot beyond 0.2 km/h. The paper's law (no feedforward) is
+    still 1.7 km/h below after that second."""
+    _, tr, _, i_max = drive(model, full_load_step, law)
+    u_min, err_kmh, over_kmh = landing(tr, i_max)
+    assert bool(u_min >= 0.0 and err_kmh <= 0.2 and over_kmh <= 0.2) is ok, \
+        (u_min, err_kmh, over_kmh)

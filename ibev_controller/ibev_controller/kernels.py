@@ -67,7 +67,15 @@ class Law(IntEnum):
     SAT = 2         # 1 if the last command was clipped
     V = 3           # last unsaturated command
     R_GOV = 4       # governed reference: the reference as fast as the drive can follow it
+    LAND = 5        # 0: no landing; 1: the last step was governed; 2: landing
+    R_LAND = 6      # landing: the feedforward rate added to the reference's own (tapers)
+    R_FB = 7        # landing: the reference the law follows, from the output to r_g
 
+
+#: A landing ends once its reference is within this fraction of ``lead`` of ``r_g``; the
+#: law's reference then steps onto ``r_g`` by at most that (1 % of 1 km/h: a duty step
+#: below 0.01 on IMK-1).
+LAND_END_FRAC = 0.01
 
 N_LQI = len(Lqi)
 N_LQI_FF = len(Lqi) + len(LqiFf)
@@ -207,6 +215,21 @@ def lqi_ff_step(xh, r, u_a, Kx, C, x_op, Nx, x1, i_index, prm, st):
     [u_min, u_max]; the integrator integrates ``r_g - C x_hat``. On a reference the drive can
     follow, ``r_g = r`` and the rate is the backward difference of successive references.
 
+    Landing: when the governor lets go (``r_g`` meets ``r``), the output is still up to
+    ``lead`` below it and the feedforward rate falls from ``rdot_max`` to the reference's
+    own. Followed at once, that asks for the steady current in one step (the command fell
+    from the limit's duty to a negative one, braking a car below its reference), and the
+    integrator still holds what back-calculation put there against the feedback on the
+    lead (its slow unwinding left the car below the reference for seconds). Instead the law
+    lands: it follows ``r_f``, which starts at the output and rises at the reference's own
+    rate plus a landing rate that starts at ``rdot_max`` and tapers as ``r_f`` closes on
+    ``r_g`` (an exponential approach with the time constant gap / ``rdot_max``, so the
+    feedforward asks for just the missing speed); the integrator is moved so that the
+    command of the hand-over is the one the law gives on ``r_g`` (it drops what it held
+    against the lead) and integrates ``r_f - y`` while landing. The landing ends within
+    ``LAND_END_FRAC`` of ``lead``, when the governor takes over again, or when the drive
+    has no acceleration left (``rdot_max = 0``).
+
     Anti-windup by back-calculation (no switching, so no limit cycle): the integrator is
     moved by ``k_b`` of the gap between the last unsaturated command and what was applied:
     ``u_a``, the duty the drive applied for it (NaN: not known), where the drive gave less
@@ -226,6 +249,9 @@ def lqi_ff_step(xh, r, u_a, Kx, C, x_op, Nx, x1, i_index, prm, st):
     limited = started and u_a == u_a and v_last > 0.0 and u_a < u_last
     rdot = 0.0
     r_g = r
+    r_f = r           # the reference the law follows: r_g, or the landing reference
+    landing = False
+    handover = False  # the first landing step
     if started:
         r_prev = st[Law.R_GOV]
         rdot_max = math.inf
@@ -244,15 +270,40 @@ def lqi_ff_step(xh, r, u_a, Kx, C, x_op, Nx, x1, i_index, prm, st):
                 governed = True
         if governed and rdot_max < math.inf:
             rdot = rdot_max          # the feedforward asks for the limit's current
+            st[Law.LAND] = 1.0
+            st[Law.R_LAND] = rdot_max
         else:
             rdot = (r_g - r_prev) / dt
+            if st[Law.LAND] != 0.0:
+                handover = st[Law.LAND] == 1.0
+                r_from = min(y, r_g) if handover else st[Law.R_FB]
+                gap = r_g - r_from
+                rate = st[Law.R_LAND]
+                if gap > LAND_END_FRAC * prm[LqiFf.LEAD] and rate > 0.0 and rdot_max > 0.0:
+                    rdot = min(rdot + rate, rdot_max)
+                    r_f = min(r_from + rdot * dt, r_g)
+                    landing = True
+                    st[Law.LAND] = 2.0
+                    st[Law.R_LAND] = rate * math.exp(-dt * rate / gap)
+                    st[Law.R_FB] = r_f
+                else:
+                    handover = False
+                    st[Law.LAND] = 0.0
     st[Law.R_GOV] = r_g
-    dr = r_g - prm[LqiFf.R_OP]
+    if not landing:
+        r_f = r_g
+    dr = r_f - prm[LqiFf.R_OP]
     kdx = 0.0
     for i in range(xh.size):
         kdx += Kx[i] * (xh[i] - x_op[i] - Nx[i] * dr - x1[i] * rdot)
     u_ref = prm[Lqi.U_OP] + prm[LqiFf.N_U] * dr + prm[LqiFf.U_1] * rdot
-    e = r_g - y
+    e = r_f - y
+    if handover and ki != 0.0:
+        # the command the law gives on r_g: the integrator lets go of the lead's share
+        dv = prm[LqiFf.N_U] * (r_f - r_g)
+        for i in range(xh.size):
+            dv += Kx[i] * Nx[i] * (r_f - r_g)
+        st[Law.XI] = st[Law.XI] + dv / ki
     standing = r == 0.0 and abs(y) < prm[LqiFf.Y_STAND]
     if not started:
         if prm[Lqi.BUMPLESS] != 0.0 and ki != 0.0:

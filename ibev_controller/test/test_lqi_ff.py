@@ -1,12 +1,14 @@
 """The LQI with reference feedforward and tracking anti-windup (``lqi_ff``), on IMK-1's
-linearized model: analytic steady states, the reference governor, back-calculation on the
-applied duty and the standstill hold, each against a counter-example."""
+linearized model: analytic steady states, the reference governor and the landing after it,
+back-calculation on the applied duty and the standstill hold, each against a
+counter-example."""
 
 import math
 
 import numpy as np
 import pytest
 
+from ibev_controller.kernels import Law
 from ibev_controller.lqi import (LqiController, LqiFfController, design_lqi,
                                  feedforward_gains)
 
@@ -125,6 +127,39 @@ def test_at_the_limit_the_feedforward_does_not_differentiate_output_noise(setup)
     # the state feedback alone moves the duty by K_x[omega] * 0.05 rad/s = 0.008 RMS; a
     # feedforward rate taken from the difference of the output would add about 0.3
     assert float(np.std(np.diff(u))) < 3.0 * abs(design.K_x[0]) * 0.05 * math.sqrt(2.0)
+
+
+def _hand_over(ctl, x, r):
+    """Periods on the state ``x`` (at the drive's limit, which applies at most 0.4) with
+    the reference ``r(k)``, until the governed reference meets it. Returns (last governed
+    command, command of the hand-over)."""
+    u = ctl.step(x, float(ctl.C @ x), math.nan)
+    for k in range(2000):
+        u_prev, rk = u, r(k)
+        u = ctl.step(x, rk, min(u, 0.4))
+        if ctl.st[Law.R_GOV] == rk:
+            return u_prev, u
+    raise AssertionError("the governor never let go")
+
+
+def test_at_the_hand_over_the_command_holds_and_the_law_lands_from_the_output(setup):
+    lin, design, ff = setup
+    x = _at_the_limit(setup)
+    y = float(design.C @ x)
+    # the governed reference held 5 rad/s above the output (its lead) until the reference
+    # comes within the lead
+    ctl = make(setup, lead=5.0, bumpless=True, u_start=0.5)
+    u_gov, u_hand = _hand_over(ctl, x, lambda k: y + (15.0 if k < 300 else 5.0))
+    assert u_hand == pytest.approx(u_gov, abs=0.01)
+    r_land, rate = ctl.st[Law.R_FB], ctl.st[Law.R_LAND]
+    assert ctl.st[Law.LAND] == 2.0 and y < r_land < y + 0.5     # landing, from the output
+    u = [ctl.step(x, y + 5.0, 0.4) for _ in range(3)]
+    assert ctl.st[Law.R_LAND] < rate and ctl.st[Law.R_FB] > r_land and min(u) > 0.0  # tapers
+    # counter-example: an unbounded governor (a torque model's: no lead, no landing) that
+    # meets a constant reference drops its feedforward rate at once, and the command
+    free = make(setup, bumpless=True, u_start=0.5)
+    u_gov, u_hand = _hand_over(free, x, lambda k: y + 15.0)
+    assert u_gov - u_hand > 0.1, (u_gov, u_hand)
 
 
 def test_back_calculation_returns_the_command_to_what_the_drive_applied(setup):
