@@ -583,8 +583,19 @@ def resolved_parameters(setup: Setup) -> Dict[str, Any]:
             "vehicle_plant": setup.params_plant}
 
 
-#: Columns of the per-step trace (reference engine and fast engine write the same).
 def trace_columns(setup: Setup):
+    """Columns of the per-step trace (reference engine and fast engine write the same), one
+    row per control step k: ``t_s`` (k dt), ``ref_speed_mps`` and ``speed_mps`` (reference
+    and driven vehicle speed), ``y`` and ``r_output`` (the measured output of the sample of
+    step k, noise included, and its reference, in output units: rad/s of the motor for a
+    speed model, N*m for a torque model), ``u_c`` (the command, duty), ``saturated`` (1: the law clipped it), ``v_b_v``,
+    ``i_b_a``, ``soc_frac``, ``i_m_a`` (battery voltage and current, state of charge, motor
+    current of the sample of step k), ``u_applied`` (the duty the drive applied for the
+    command of step k-1, ``V_m / (K_c V_b)``; NaN at step 0, before any command),
+    ``limit_side`` (``ibev_plant.kernels.Limit``: which drive limit cut the command, 0 none)
+    and ``xhat_<state>`` (the estimate after the update with the sample of step k, in the
+    state's own unit).
+    """
     names = [f"xhat_{s}" for s in setup.lin.state_names]
     return ["t_s", "ref_speed_mps", "speed_mps", "y", "r_output", "u_c", "saturated",
             "v_b_v", "i_b_a", "soc_frac", "i_m_a", "u_applied", "limit_side"] + names
